@@ -1,0 +1,151 @@
+"""The per-tick control computation shared by the offline simulator and the daemon.
+
+Theory of operation
+-------------------
+One tick turns an estimated pose of O (ENU, yaw CCW from east), the measured speed and the
+measured front-wheel angle into a steering command:
+
+1. project O onto the path with a :class:`~implementd.path.PathTracker` (local search from the
+   previous match): s, y, theta~ = wrap(psi - psi_p(s)), c(s), dc/ds;
+2. when ``tool_error = "exact"``, also project the implement point T (its own tracker, so its
+   continuity along the path is kept separately) and hand its lateral distance to the law as
+   y_T; with ``"formula"`` the law uses the paper's local-circle relation (eq. RelationEcart);
+3. call the selected law (classical, desired-deviation, backstepping or line-shift) with the
+   settings in force.
+
+Settings (law, gains, implement geometry, limits) are one frozen :class:`ControlSettings` value:
+the daemon replaces it between ticks, so a tick never sees half of a change.
+
+Sans-IO: no clock, no I/O; the caller owns time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from enum import StrEnum
+
+from implementd.estimation import Pose2D
+from implementd.geometry import ImplementGeometry, check_h5, tool_point
+from implementd.laws import (
+    ControlGeometry,
+    Deviation,
+    Gains,
+    LawName,
+    Measurement,
+    SteeringCommand,
+    SteeringLimits,
+    compute_command,
+)
+from implementd.path import MatchStatus, Path, PathMatch, PathTracker
+
+
+class ToolErrorSource(StrEnum):
+    """Where the laws take y_T from."""
+
+    FORMULA = "formula"  # eq. RelationEcart from (y, theta~, c) at O: the paper's choice
+    EXACT = "exact"  # T projected onto the stored path
+
+
+@dataclass(frozen=True, slots=True)
+class ControlSettings:
+    """Everything a tick needs besides the measurements; swapped atomically."""
+
+    law: LawName
+    gains: Gains
+    wheelbase: float
+    implement: ImplementGeometry
+    limits: SteeringLimits
+    tool_error: ToolErrorSource = ToolErrorSource.FORMULA
+
+    @property
+    def geometry(self) -> ControlGeometry:
+        return ControlGeometry(wheelbase=self.wheelbase, implement=self.implement)
+
+    def with_implement(self, implement: ImplementGeometry) -> ControlSettings:
+        return replace(self, implement=implement)
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    """What one tick computed; ``command`` is None when O could not be placed on the path."""
+
+    match: PathMatch | None
+    tool_match: PathMatch | None
+    deviation: Deviation | None
+    command: SteeringCommand | None
+
+    @property
+    def tool_lateral(self) -> float | None:
+        """y_T as the law saw it (exact or formula)."""
+        if self.command is not None and self.command.diagnostics.tool_lateral is not None:
+            return self.command.diagnostics.tool_lateral
+        return None if self.tool_match is None else self.tool_match.lateral
+
+
+class Controller:
+    """Path projection plus law evaluation, one call per control tick."""
+
+    def __init__(self, path: Path, settings: ControlSettings, *, capture_distance: float = 5.0):
+        self._path = path
+        self._settings = settings
+        self._capture_distance = capture_distance
+        self._tracker = PathTracker(path, capture_distance=capture_distance)
+        self._tool_tracker = PathTracker(path, capture_distance=capture_distance + settings.implement.reach)
+
+    @property
+    def path(self) -> Path:
+        return self._path
+
+    @property
+    def settings(self) -> ControlSettings:
+        return self._settings
+
+    def h5_ok(self, implement: ImplementGeometry | None = None) -> bool:
+        geometry = self._settings.implement if implement is None else implement
+        return check_h5(geometry, self._path.max_abs_curvature).ok
+
+    def apply(self, settings: ControlSettings) -> None:
+        """Install new settings; they take effect at the next :meth:`tick`."""
+        if settings.implement != self._settings.implement:
+            self._tool_tracker = PathTracker(
+                self._path, capture_distance=self._capture_distance + settings.implement.reach
+            )
+        self._settings = settings
+
+    def reset(self) -> None:
+        """Forget the previous matches (after a re-localisation or a path change)."""
+        self._tracker.reset()
+        self._tool_tracker.reset()
+
+    def tick(self, pose: Pose2D, speed: float, steering_angle: float) -> TickResult:
+        settings = self._settings
+        match = self._tracker.project(pose.x, pose.y, pose.yaw)
+        tool_x, tool_y = tool_point(pose.x, pose.y, pose.yaw, settings.implement)
+        tool_match = self._tool_tracker.project(tool_x, tool_y, pose.yaw)
+        if match is None or match.angular is None:
+            return TickResult(match, tool_match, None, None)
+        exact_tool = None
+        if settings.tool_error is ToolErrorSource.EXACT:
+            if tool_match is None or tool_match.status is not MatchStatus.ON_PATH:
+                return TickResult(match, tool_match, None, None)
+            exact_tool = tool_match.lateral
+        deviation = Deviation(
+            lateral=match.lateral,
+            angular=match.angular,
+            curvature=match.curvature,
+            curvature_rate=match.curvature_rate,
+            tool_lateral=exact_tool,
+        )
+        measurement = Measurement(speed=speed, steering_angle=steering_angle)
+        command = compute_command(
+            settings.law, deviation, settings.geometry, settings.gains, settings.limits, measurement
+        )
+        return TickResult(match, tool_match, deviation, command)
+
+
+def finite_or_none(value: float | None) -> float | None:
+    """Drop non-finite values at the edges (telemetry, status): never print NaN as a number."""
+    if value is None or not math.isfinite(value):
+        return None
+    return value

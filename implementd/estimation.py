@@ -1,0 +1,266 @@
+"""Pose estimation: antenna fix + heading -> rear-axle pose O, predicted to the control instant.
+
+Theory of operation
+-------------------
+Frames (conventions.md): local ENU, x east, y north, yaw psi counter-clockwise from east. The
+vehicle frame has its origin O at the middle of the rear axle, x forward, y left. The GNSS antenna
+A sits at the lever arm (ax, ay, az) in that frame, so
+
+    O = A - R(psi) (ax, ay),      R(psi) = [[cos, -sin], [sin, cos]].
+
+``az`` only matters with roll and pitch, which this estimator does not model (a flat field, H1):
+it is kept in the configuration so that the tilt-compensated version needs no new key.
+
+Epochs: the receiver sends a GGA (position) and an HDT/THS (heading) for each epoch, in one burst.
+A heading is paired with the most recent position when it arrives within ``pairing_window``
+seconds of it and before the next position; otherwise both are dropped rather than mixed across
+epochs. The epoch is valid at ``received_at - receiver_latency`` (monotonic time of receipt of
+the last byte, minus the receiver's documented output latency) — never the GNSS clock.
+
+Prediction (dead reckoning): between fixes, the pose is integrated from the epoch's validity time
+to the requested instant with the kinematic bicycle model (H1-H3)
+
+    x' = v cos psi,  y' = v sin psi,  psi' = v tan(delta) / L,
+
+using the latest measured steering angle delta and speed v (both change little over the at
+most ``max_prediction`` seconds this covers). The integration is exact for constant inputs
+(motion on a circular arc), so a prediction over 0.1 s adds no discretisation error.
+
+Speed: from the CAN speed frame when the vehicle provides one; otherwise from successive fixes,
+as the displacement of O along the heading over a baseline of at least ``speed_baseline``
+seconds (a 1.5 cm RTK noise over 0.1 s would give 0.2 m/s of speed noise; over 0.5 s, 0.04 m/s).
+The VTG course is never used for speed or heading at low speed.
+
+Units: metres, radians, seconds, m/s. No clock reads: every time is an argument.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+from implementd.angles import wrap_angle
+from implementd.errors import ConfigError
+
+# Below this |v tan(delta) / L| * dt the arc is integrated as a straight segment (avoids 0/0).
+_STRAIGHT_TURN = 1e-9
+
+
+@dataclass(frozen=True, slots=True)
+class Pose2D:
+    """A planar pose in the local ENU frame: position (m) and yaw (rad, CCW from east)."""
+
+    x: float
+    y: float
+    yaw: float
+
+
+@dataclass(frozen=True, slots=True)
+class LeverArm:
+    """Antenna position in the vehicle frame (m): x forward, y left, z up from O."""
+
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+
+
+def rear_axle_from_antenna(antenna_x: float, antenna_y: float, yaw: float, arm: LeverArm) -> Pose2D:
+    """The pose of O from the antenna's ENU position and the vehicle yaw."""
+    cos_p = math.cos(yaw)
+    sin_p = math.sin(yaw)
+    return Pose2D(
+        antenna_x - (arm.x * cos_p - arm.y * sin_p),
+        antenna_y - (arm.x * sin_p + arm.y * cos_p),
+        yaw,
+    )
+
+
+def antenna_from_rear_axle(pose: Pose2D, arm: LeverArm) -> tuple[float, float]:
+    """The antenna's ENU position for a pose of O (the inverse of :func:`rear_axle_from_antenna`)."""
+    cos_p = math.cos(pose.yaw)
+    sin_p = math.sin(pose.yaw)
+    return (
+        pose.x + arm.x * cos_p - arm.y * sin_p,
+        pose.y + arm.x * sin_p + arm.y * cos_p,
+    )
+
+
+def propagate(pose: Pose2D, speed: float, steering_angle: float, wheelbase: float, dt: float) -> Pose2D:
+    """Integrate the kinematic bicycle exactly over ``dt`` for constant speed and steering."""
+    distance = speed * dt
+    turn = distance * math.tan(steering_angle) / wheelbase
+    if abs(turn) < _STRAIGHT_TURN:
+        mid = pose.yaw + 0.5 * turn
+        return Pose2D(
+            pose.x + distance * math.cos(mid),
+            pose.y + distance * math.sin(mid),
+            wrap_angle(pose.yaw + turn),
+        )
+    radius = distance / turn
+    yaw_end = pose.yaw + turn
+    return Pose2D(
+        pose.x + radius * (math.sin(yaw_end) - math.sin(pose.yaw)),
+        pose.y - radius * (math.cos(yaw_end) - math.cos(pose.yaw)),
+        wrap_angle(yaw_end),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorConfig:
+    """Parameters of :class:`PoseEstimator`; validated on construction."""
+
+    wheelbase: float
+    lever_arm: LeverArm = LeverArm()
+    receiver_latency: float = 0.0
+    pairing_window: float = 0.05
+    max_prediction: float = 0.5
+    speed_baseline: float = 0.5
+    speed_from_can: bool = True
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("vehicle.wheelbase", self.wheelbase, 0.1, 20.0),
+            ("gnss.receiver_latency", self.receiver_latency, 0.0, 1.0),
+            ("gnss.pairing_window", self.pairing_window, 0.001, 1.0),
+            ("estimation.max_prediction", self.max_prediction, 0.01, 5.0),
+            ("estimation.speed_baseline", self.speed_baseline, 0.05, 10.0),
+        )
+        for key, value, low, high in checks:
+            if not (math.isfinite(value) and low <= value <= high):
+                raise ConfigError(key, f"must be within [{low}, {high}], got {value!r}")
+        for axis in ("x", "y", "z"):
+            value = getattr(self.lever_arm, axis)
+            if not (math.isfinite(value) and abs(value) <= 20.0):
+                raise ConfigError(f"vehicle.antenna.{axis}", f"must be within 20 m, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class Epoch:
+    """A position and a heading from the same receiver epoch, with O derived from them."""
+
+    rear_axle: Pose2D
+    quality: int
+    valid_at: float
+    received_at: float
+
+
+@dataclass(frozen=True, slots=True)
+class PoseEstimate:
+    """The pose of O predicted for ``at``, with what it was built from."""
+
+    pose: Pose2D
+    speed: float | None
+    steering_angle: float | None
+    at: float
+    epoch: Epoch
+
+    @property
+    def age(self) -> float:
+        """Seconds between the epoch's validity and the instant of the estimate."""
+        return self.at - self.epoch.valid_at
+
+
+class PoseEstimator:
+    """Pairs positions with headings by epoch and predicts O's pose to each control instant."""
+
+    def __init__(self, config: EstimatorConfig) -> None:
+        self._config = config
+        self._pending: tuple[float, float, int, float] | None = None  # x, y, quality, received_at
+        self._epoch: Epoch | None = None
+        self._steering: tuple[float, float] | None = None  # angle, at
+        self._can_speed: tuple[float, float] | None = None  # speed, at
+        self._fix_speed: float | None = None
+        self._history: deque[Epoch] = deque(maxlen=64)
+        self.epochs_paired = 0
+        self.positions_unpaired = 0
+        self.headings_unpaired = 0
+
+    @property
+    def config(self) -> EstimatorConfig:
+        return self._config
+
+    @property
+    def last_epoch(self) -> Epoch | None:
+        return self._epoch
+
+    def on_position(self, east: float, north: float, quality: int, received_at: float) -> None:
+        """An antenna position (ENU metres at the path's datum) from a GGA."""
+        if self._pending is not None:
+            self.positions_unpaired += 1
+        self._pending = (east, north, quality, received_at)
+
+    def on_heading(self, yaw: float, received_at: float) -> Epoch | None:
+        """A heading (yaw, rad); completes the epoch if it pairs with the pending position."""
+        pending = self._pending
+        if pending is None or not (0.0 <= received_at - pending[3] <= self._config.pairing_window):
+            self.headings_unpaired += 1
+            if pending is not None and received_at - pending[3] > self._config.pairing_window:
+                self.positions_unpaired += 1
+                self._pending = None
+            return None
+        self._pending = None
+        east, north, quality, position_at = pending
+        epoch = Epoch(
+            rear_axle=rear_axle_from_antenna(east, north, yaw, self._config.lever_arm),
+            quality=quality,
+            valid_at=position_at - self._config.receiver_latency,
+            received_at=received_at,
+        )
+        self._update_fix_speed(epoch)
+        self._epoch = epoch
+        self._history.append(epoch)
+        self.epochs_paired += 1
+        return epoch
+
+    def on_steering(self, angle: float, at: float) -> None:
+        self._steering = (angle, at)
+
+    def on_speed(self, speed: float, at: float) -> None:
+        self._can_speed = (speed, at)
+
+    def invalidate(self) -> None:
+        """Forget the current epoch (e.g. after a position jump or a quality drop)."""
+        self._epoch = None
+        self._pending = None
+        self._history.clear()
+        self._fix_speed = None
+
+    def speed(self) -> float | None:
+        """The speed used for prediction: CAN when configured, otherwise from the fixes."""
+        if self._config.speed_from_can:
+            return None if self._can_speed is None else self._can_speed[0]
+        return self._fix_speed
+
+    def _update_fix_speed(self, epoch: Epoch) -> None:
+        # Oldest epoch at least a baseline ago: a longer baseline divides the position noise.
+        base: Epoch | None = None
+        for past in reversed(self._history):
+            if epoch.valid_at - past.valid_at >= self._config.speed_baseline:
+                base = past
+                break
+        if base is None:
+            return
+        dt = epoch.valid_at - base.valid_at
+        if dt > 4.0 * self._config.speed_baseline:
+            self._fix_speed = None
+            return
+        dx = epoch.rear_axle.x - base.rear_axle.x
+        dy = epoch.rear_axle.y - base.rear_axle.y
+        mean_yaw = base.rear_axle.yaw + 0.5 * wrap_angle(epoch.rear_axle.yaw - base.rear_axle.yaw)
+        self._fix_speed = (dx * math.cos(mean_yaw) + dy * math.sin(mean_yaw)) / dt
+
+    def predict(self, now: float) -> PoseEstimate | None:
+        """O's pose at ``now``; None without an epoch or beyond ``max_prediction``."""
+        epoch = self._epoch
+        if epoch is None:
+            return None
+        dt = now - epoch.valid_at
+        if dt < 0.0 or dt > self._config.max_prediction:
+            return None
+        speed = self.speed()
+        steering = None if self._steering is None else self._steering[0]
+        pose = epoch.rear_axle
+        if speed is not None and steering is not None and dt > 0.0:
+            pose = propagate(pose, speed, steering, self._config.wheelbase, dt)
+        return PoseEstimate(pose=pose, speed=speed, steering_angle=steering, at=now, epoch=epoch)

@@ -1,0 +1,162 @@
+"""Telemetry rows and their CSV form, shared by the simulator, the daemon and ``implementd report``.
+
+The header is fixed (SI units; angles in radians): ``t,s,segment,x,y,psi,lat_err,ang_err,
+curvature,tool_err,delta_cmd,delta_meas,v``. ``s``, ``x``, ``y``, ``psi``, ``lat_err`` and
+``ang_err`` are those of the rear-axle midpoint O; ``tool_err`` is the exact implement lateral
+error y_T (T projected onto the path); ``delta_cmd`` is the commanded front-wheel angle (empty
+when none was commanded) and ``delta_meas`` the measured one. A sidecar ``<file>.meta.json``
+records what produced the file (law, implement geometry, scenario, seed).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from implementd.errors import ImplementdError
+
+TELEMETRY_HEADER: tuple[str, ...] = (
+    "t",
+    "s",
+    "segment",
+    "x",
+    "y",
+    "psi",
+    "lat_err",
+    "ang_err",
+    "curvature",
+    "tool_err",
+    "delta_cmd",
+    "delta_meas",
+    "v",
+)
+
+
+class TelemetryError(ImplementdError, ValueError):
+    """A telemetry file is missing, has another header, or holds a row that does not parse."""
+
+
+@dataclass(frozen=True, slots=True)
+class TelemetryRow:
+    t: float
+    s: float
+    segment: str
+    x: float
+    y: float
+    psi: float
+    lat_err: float
+    ang_err: float
+    curvature: float
+    tool_err: float | None
+    delta_cmd: float | None
+    delta_meas: float
+    v: float
+
+    def as_csv(self) -> list[str]:
+        return [
+            f"{self.t:.4f}",
+            f"{self.s:.4f}",
+            self.segment,
+            f"{self.x:.4f}",
+            f"{self.y:.4f}",
+            f"{self.psi:.6f}",
+            f"{self.lat_err:.5f}",
+            f"{self.ang_err:.6f}",
+            f"{self.curvature:.6f}",
+            _optional(self.tool_err, 5),
+            _optional(self.delta_cmd, 6),
+            f"{self.delta_meas:.6f}",
+            f"{self.v:.4f}",
+        ]
+
+
+def _optional(value: float | None, digits: int) -> str:
+    return "" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def write_rows(handle: IO[str], rows: Iterable[TelemetryRow], *, header: bool = True) -> None:
+    writer = csv.writer(handle, lineterminator="\n")
+    if header:
+        writer.writerow(TELEMETRY_HEADER)
+    for row in rows:
+        writer.writerow(row.as_csv())
+
+
+def write_telemetry(file: str | Path, rows: Iterable[TelemetryRow], meta: Mapping[str, Any]) -> None:
+    target = Path(file)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with target.open("w", encoding="utf-8", newline="") as handle:
+        write_rows(handle, rows)
+    meta_path(target).write_text(json.dumps(dict(meta), indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+
+def meta_path(file: Path) -> Path:
+    return file.with_name(file.name + ".meta.json")
+
+
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    """A telemetry file as columns; NaN where a row had no value."""
+
+    name: str
+    meta: Mapping[str, Any]
+    columns: Mapping[str, NDArray[np.float64]]
+    segments: tuple[str, ...]
+    extra: Mapping[str, tuple[str, ...]]
+
+    def __len__(self) -> int:
+        return len(self.segments)
+
+
+def read_telemetry(file: str | Path) -> Telemetry:
+    """Read a telemetry CSV (the simulator's or the daemon's; extra trailing columns are kept)."""
+    source = Path(file)
+    try:
+        handle = source.open(encoding="utf-8", newline="")
+    except OSError as err:
+        raise TelemetryError(f"{source}: cannot be read: {err.strerror or err}") from err
+    with handle:
+        reader = csv.reader(handle)
+        header = next(reader, None)
+        if header is None or tuple(header[: len(TELEMETRY_HEADER)]) != TELEMETRY_HEADER:
+            raise TelemetryError(f"{source}: header is not the telemetry header {','.join(TELEMETRY_HEADER)}")
+        numeric = [name for name in TELEMETRY_HEADER if name != "segment"]
+        data: dict[str, list[float]] = {name: [] for name in numeric}
+        extra_names = header[len(TELEMETRY_HEADER) :]
+        extra: dict[str, list[str]] = {name: [] for name in extra_names}
+        segments: list[str] = []
+        for line_number, row in enumerate(reader, start=2):
+            if len(row) != len(header):
+                raise TelemetryError(f"{source}:{line_number}: expected {len(header)} fields, got {len(row)}")
+            record = dict(zip(header, row, strict=True))
+            try:
+                for name in numeric:
+                    text = record[name]
+                    data[name].append(float(text) if text else math.nan)
+            except ValueError as err:
+                raise TelemetryError(f"{source}:{line_number}: {err}") from err
+            segments.append(record["segment"])
+            for name in extra_names:
+                extra[name].append(record[name])
+    meta: Mapping[str, Any] = {}
+    sidecar = meta_path(source)
+    if sidecar.exists():
+        try:
+            meta = json.loads(sidecar.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as err:
+            raise TelemetryError(f"{sidecar}: not valid JSON: {err}") from err
+    return Telemetry(
+        name=str(meta.get("label", source.stem)),
+        meta=meta,
+        columns={name: np.asarray(values, dtype=float) for name, values in data.items()},
+        segments=tuple(segments),
+        extra={name: tuple(values) for name, values in extra.items()},
+    )

@@ -1,0 +1,182 @@
+"""Strict reading of TOML tables: every key is known, typed and in range, or the load fails.
+
+Each accessor names the full dotted key in its error, so a bad file is fixed in one look.
+A :class:`Table` remembers which keys were read; :meth:`Table.finish` rejects the rest.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from implementd.errors import ConfigError
+
+
+def load_toml(path: str | Path, *, error: type[ConfigError] = ConfigError) -> Table:
+    """Parse a TOML file into a :class:`Table`; a missing or broken file names itself."""
+    file = Path(path)
+    try:
+        with file.open("rb") as handle:
+            data = tomllib.load(handle)
+    except FileNotFoundError as err:
+        raise error(str(file), "file not found") from err
+    except OSError as err:
+        raise error(str(file), f"cannot be read: {err.strerror or err}") from err
+    except tomllib.TOMLDecodeError as err:
+        raise error(str(file), f"is not valid TOML: {err}") from err
+    return Table(data, "", error=error, origin=file)
+
+
+class Table:
+    """A TOML table being read; ``prefix`` is its dotted position in the file."""
+
+    def __init__(
+        self,
+        data: Mapping[str, Any],
+        prefix: str,
+        *,
+        error: type[ConfigError] = ConfigError,
+        origin: Path | None = None,
+    ) -> None:
+        self._data = data
+        self._prefix = prefix
+        self._seen: set[str] = set()
+        self._error = error
+        self.origin = origin
+
+    def key(self, name: str) -> str:
+        return f"{self._prefix}.{name}" if self._prefix else name
+
+    def fail(self, name: str, reason: str) -> ConfigError:
+        return self._error(self.key(name), reason)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._data
+
+    def _raw(self, name: str) -> Any:
+        self._seen.add(name)
+        return self._data[name]
+
+    def table(self, name: str, *, required: bool = False) -> Table:
+        if name not in self._data:
+            if required:
+                raise self.fail(name, "missing table")
+            self._seen.add(name)
+            return Table({}, self.key(name), error=self._error, origin=self.origin)
+        value = self._raw(name)
+        if not isinstance(value, dict):
+            raise self.fail(name, f"must be a table, got {type(value).__name__}")
+        return Table(value, self.key(name), error=self._error, origin=self.origin)
+
+    def tables(self, name: str) -> list[Table]:
+        if name not in self._data:
+            self._seen.add(name)
+            return []
+        value = self._raw(name)
+        if not isinstance(value, list) or not all(isinstance(item, dict) for item in value):
+            raise self.fail(name, "must be an array of tables ([[...]])")
+        return [
+            Table(item, f"{self.key(name)}[{index}]", error=self._error, origin=self.origin)
+            for index, item in enumerate(value)
+        ]
+
+    def number(
+        self,
+        name: str,
+        default: float | None = None,
+        *,
+        low: float = -math.inf,
+        high: float = math.inf,
+        low_open: bool = False,
+        unit: str = "",
+    ) -> float:
+        if name not in self._data:
+            if default is None:
+                raise self.fail(name, "missing")
+            self._seen.add(name)
+            return default
+        value = self._raw(name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(name, f"must be a number{_unit(unit)}, got {type(value).__name__}")
+        number = float(value)
+        if not math.isfinite(number):
+            raise self.fail(name, f"must be finite, got {number}")
+        too_low = number <= low if low_open else number < low
+        if too_low or number > high:
+            bracket = "(" if low_open else "["
+            raise self.fail(name, f"must be in {bracket}{low:g}, {high:g}]{_unit(unit)}, got {number:g}")
+        return number
+
+    def integer(self, name: str, default: int | None = None, *, low: int, high: int) -> int:
+        if name not in self._data:
+            if default is None:
+                raise self.fail(name, "missing")
+            self._seen.add(name)
+            return default
+        value = self._raw(name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(name, f"must be an integer, got {type(value).__name__}")
+        if not low <= value <= high:
+            raise self.fail(name, f"must be in [{low}, {high}], got {value}")
+        return value
+
+    def string(self, name: str, default: str | None = None, *, choices: tuple[str, ...] = ()) -> str:
+        if name not in self._data:
+            if default is None:
+                raise self.fail(name, "missing")
+            self._seen.add(name)
+            return default
+        value = self._raw(name)
+        if not isinstance(value, str):
+            raise self.fail(name, f"must be a string, got {type(value).__name__}")
+        if choices and value not in choices:
+            raise self.fail(name, f"must be one of {', '.join(choices)}; got {value!r}")
+        return value
+
+    def boolean(self, name: str, default: bool | None = None) -> bool:
+        if name not in self._data:
+            if default is None:
+                raise self.fail(name, "missing")
+            self._seen.add(name)
+            return default
+        value = self._raw(name)
+        if not isinstance(value, bool):
+            raise self.fail(name, f"must be true or false, got {type(value).__name__}")
+        return value
+
+    def numbers(self, name: str, *, length: int | None = None, unit: str = "") -> list[float]:
+        if name not in self._data:
+            raise self.fail(name, "missing")
+        value = self._raw(name)
+        if not isinstance(value, list) or not all(
+            isinstance(item, int | float) and not isinstance(item, bool) for item in value
+        ):
+            raise self.fail(name, f"must be an array of numbers{_unit(unit)}")
+        if length is not None and len(value) != length:
+            raise self.fail(name, f"must have {length} numbers, got {len(value)}")
+        floats = [float(item) for item in value]
+        if not all(math.isfinite(item) for item in floats):
+            raise self.fail(name, "must hold finite numbers")
+        return floats
+
+    def strings(self, name: str, *, choices: tuple[str, ...] = ()) -> list[str]:
+        value = self._raw(name) if name in self._data else None
+        if not isinstance(value, list) or not all(isinstance(item, str) for item in value):
+            raise self.fail(name, "must be an array of strings")
+        for item in value:
+            if choices and item not in choices:
+                raise self.fail(name, f"entries must be among {', '.join(choices)}; got {item!r}")
+        return list(value)
+
+    def finish(self) -> None:
+        """Reject keys that nothing read: a typo must not be silently ignored."""
+        unknown = sorted(set(self._data) - self._seen)
+        if unknown:
+            raise self.fail(unknown[0], "unknown key" + (f" (also: {', '.join(unknown[1:])})" if unknown[1:] else ""))
+
+
+def _unit(unit: str) -> str:
+    return f" ({unit})" if unit else ""
