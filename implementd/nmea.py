@@ -1,0 +1,867 @@
+"""NMEA 0183 input: a sans-IO framer and decoder for GGA, HDT, THS and VTG.
+
+Theory of operation
+-------------------
+The receiver is a state machine in the style of h11: the caller feeds it bytes as they arrive
+together with the monotonic time of receipt (float seconds; this module never reads a clock),
+and gets back the decoded events. Nothing here does I/O and nothing raises into the caller for
+any byte input: every line that does not decode is counted in :attr:`NmeaReceiver.stats` under
+a :class:`RejectReason` and dropped.
+
+Framing (:meth:`NmeaReceiver.feed`)
+    * Bytes are skipped until a ``$`` (``!`` AIS-style encapsulation is not accepted). Skipped
+      bytes other than CR/LF -- NUL padding, terminal escapes, UBX or RTCM binary, gpsd JSON --
+      are counted in ``bytes_discarded``.
+    * A line is the printable ASCII (0x20..0x7e) from ``$`` up to CR or LF. At most
+      ``max_line_length`` characters (``$`` to the last checksum digit) are buffered; a longer
+      line is rejected ``TOO_LONG`` and the framer resyncs at the next ``$`` (or after the next
+      CR/LF), so a 100 kB line without a newline never grows memory.
+    * A line interrupted by a new ``$`` or by a non-printable byte was never terminated. It is
+      decoded anyway when it ends in a complete, valid ``*hh`` checksum (the checksum covers the
+      content; only the terminator was lost), otherwise it is rejected ``MALFORMED``
+      (truncated). This is how ``$GPGGA,030130$GPGLL,...*41`` loses the broken GGA and keeps the
+      GLL that follows.
+    * The checksum ``*hh`` is required: without it the line is ``NO_CHECKSUM``.
+    * Each event carries the ``received_at`` of the chunk that held the line's last byte.
+
+Decoding (:func:`decode_sentence`)
+    Any two-letter talker is accepted (GP, GN, GL, GA, GB, BD, QZ, HE, IN, ...). pynmea2 1.19.0
+    supplies the field layout of GGA, HDT and VTG (field names -> positions and the expected
+    field counts); the conversion is done here, strictly, because pynmea2's typed accessors
+    return the raw string when a conversion fails and its ``latitude`` does not check that the
+    minutes are below 60. pynmea2 has no THS; it is ``$--THS,heading,mode*hh`` with mode
+    A (autonomous), E (estimated / dead reckoning), M (manual), S (simulator), V (invalid).
+    Numbers must be plain decimals (``[+-]digits[.digits]``): ``nan``, ``inf``, ``1e3`` and
+    ``1_0``, which Python's ``float`` would take, are ``BAD_FIELD``.
+
+Units and ranges of what comes out
+    * :class:`GgaFix`: WGS-84 geodetic latitude in [-90, 90] and longitude in [-180, 180]
+      degrees (the interface unit; the ENU projection lives elsewhere), altitude above mean sea
+      level and geoid separation in metres, ``height_m`` = altitude + separation (ellipsoidal),
+      ``utc_seconds`` seconds of the UTC day in [0, 86401). A leap second ``235960.xx`` is a
+      valid UTC time and is decoded as 86400.xx (it is the last second of that day, so the
+      value stays monotonic within the day); any other second 60 is ``BAD_FIELD``. Use
+      ``received_at`` (monotonic), never ``utc_seconds``, for time differences.
+    * Quality: 0 or empty is ``NO_FIX``; 1..9 are decoded with their :class:`FixQuality`.
+      ESTIMATED (6), MANUAL (7) and SIMULATION (8) are passed on with their quality so the
+      safety supervisor can refuse them; SIMULATION is never a real fix (a receiver in demo
+      mode prints it while the antenna sees nothing). A satellite quality (1-5, 9) with
+      ``00`` satellites in use is contradictory and ``NO_SATELLITES`` (an empty satellite
+      field is unknown, not zero, and is accepted as None). A GGA may omit the trailing
+      correction-age and station fields (12 or 13 fields, Saab R4); they read as None.
+    * A position that is empty or zero-filled (``0000.0000,N,00000.0000,E``) is never a
+      position: ``ZERO_POSITION``, whatever the quality says.
+    * :class:`HeadingReading`: true heading in degrees clockwise from north in [0, 360) (360.0
+      is read as 0.0) and yaw in radians CCW from east in (-pi, pi] through
+      :func:`implementd.angles.heading_deg_to_yaw` (conventions.md, "World frame"). An empty
+      heading (``$GPHDT,,T``) is no heading: ``EMPTY_HEADING``, never 0 degrees. A negative
+      heading or one above 360 is ``OUT_OF_RANGE``; text such as ``abc`` is ``BAD_FIELD``.
+      THS mode V is ``INVALID_HEADING_MODE``; modes E/M/S are passed on in ``mode``.
+    * :class:`SpeedReading`: speed over ground in m/s from VTG's km/h field, or from knots when
+      km/h is empty or printed with fewer decimals than knots; course over ground in [0, 360)
+      degrees or None. VTG mode N (not valid) is ``INVALID_SPEED_MODE``; empty speeds are
+      ``EMPTY_SPEED``. At walking speed the course of a VTG is noise (hemi.log); it is passed
+      on as printed and the consumer must gate it on speed.
+    * Every other sentence (RMC, GSA, GSV, ZDA, GLL, proprietary ``$P...``) is counted as
+      ignored, not as an error. RMC in particular is not used: GGA carries everything RMC has
+      except the date and ground speed, and VTG carries the speed.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from enum import IntEnum, StrEnum
+from types import MappingProxyType
+from typing import Final
+
+import pynmea2
+
+from implementd.angles import heading_deg_to_yaw
+from implementd.errors import ImplementdError
+
+__all__ = [
+    "DEFAULT_MAX_LINE_LENGTH",
+    "FixQuality",
+    "GgaFix",
+    "HeadingReading",
+    "Ignored",
+    "NmeaEvent",
+    "NmeaFormatError",
+    "NmeaReceiver",
+    "RejectReason",
+    "Rejected",
+    "SpeedReading",
+    "decode_sentence",
+    "format_gga",
+    "format_hdt",
+    "format_ths",
+    "format_vtg",
+    "nmea_checksum",
+    "with_checksum",
+]
+
+DEFAULT_MAX_LINE_LENGTH: Final = 200
+"""NMEA 0183 allows 82 characters including CR LF; proprietary sentences run longer."""
+
+_MIN_LINE_LENGTH: Final = 16
+_MAX_IGNORED_KEYS: Final = 64  # bounds the stats dict against checksum-valid noise
+
+KNOT_MPS: Final = 1852.0 / 3600.0
+KMH_MPS: Final = 1.0 / 3.6
+
+# Documented ranges of decoded values (beyond them a field is OUT_OF_RANGE).
+ALTITUDE_RANGE_M: Final = (-2000.0, 100_000.0)
+GEOID_SEPARATION_RANGE_M: Final = (-200.0, 200.0)
+HDOP_MAX: Final = 1000.0
+CORRECTION_AGE_MAX_S: Final = 86_400.0
+SATELLITES_MAX: Final = 999
+SPEED_MAX_MPS: Final = 1000.0
+STATION_ID_MAX_LEN: Final = 16
+
+
+class NmeaFormatError(ImplementdError, ValueError):
+    """A value given to one of the ``format_*`` helpers cannot be written as NMEA."""
+
+
+class FixQuality(IntEnum):
+    """GGA field 6, the fix quality indicator."""
+
+    INVALID = 0
+    GPS = 1
+    DGPS = 2
+    PPS = 3
+    RTK_FIXED = 4
+    RTK_FLOAT = 5
+    ESTIMATED = 6
+    MANUAL = 7
+    SIMULATION = 8  # a receiver in simulator/demo mode: never a real fix
+    SBAS = 9
+
+
+class RejectReason(StrEnum):
+    """Why a line produced no event. Values equal names (they appear in JSON and stats)."""
+
+    BAD_CHECKSUM = "BAD_CHECKSUM"  # *hh present but does not match
+    NO_CHECKSUM = "NO_CHECKSUM"  # terminated line without *hh
+    TOO_LONG = "TOO_LONG"  # longer than max_line_length; discarded unread
+    MALFORMED = "MALFORMED"  # truncated, binary inside, bad *hh syntax, bad address, field count
+    BAD_FIELD = "BAD_FIELD"  # a field does not parse: letters in a number, minutes >= 60...
+    NO_FIX = "NO_FIX"  # GGA quality 0 or empty
+    NO_SATELLITES = "NO_SATELLITES"  # GGA satellite fix (quality 1-5, 9) from 0 satellites
+    ZERO_POSITION = "ZERO_POSITION"  # GGA lat/lon empty or zero-filled
+    EMPTY_HEADING = "EMPTY_HEADING"  # HDT/THS heading field empty
+    INVALID_HEADING_MODE = "INVALID_HEADING_MODE"  # THS mode V
+    EMPTY_SPEED = "EMPTY_SPEED"  # VTG with neither km/h nor knots
+    INVALID_SPEED_MODE = "INVALID_SPEED_MODE"  # VTG mode N
+    OUT_OF_RANGE = "OUT_OF_RANGE"  # lat > 90, lon > 180, heading outside [0, 360], ...
+
+
+@dataclass(frozen=True, slots=True)
+class GgaFix:
+    """A GGA position with a fix. Degrees at this interface; metres; seconds."""
+
+    talker: str
+    utc_seconds: float | None  # seconds of the UTC day, [0, 86401); >= 86400 only in a leap s
+    latitude_deg: float  # [-90, 90], north positive
+    longitude_deg: float  # [-180, 180], east positive
+    altitude_m: float | None  # above mean sea level
+    geoid_separation_m: float | None  # ellipsoid minus geoid
+    quality: FixQuality  # never INVALID
+    satellites: int | None
+    hdop: float | None
+    correction_age_s: float | None
+    station_id: str | None
+    received_at: float
+
+    @property
+    def height_m(self) -> float | None:
+        """Ellipsoidal (WGS-84) height: altitude + geoid separation, when both are known."""
+        if self.altitude_m is None or self.geoid_separation_m is None:
+            return None
+        return self.altitude_m + self.geoid_separation_m
+
+
+@dataclass(frozen=True, slots=True)
+class HeadingReading:
+    """A true heading from HDT or THS."""
+
+    talker: str
+    heading_deg: float  # clockwise from true north, [0, 360)
+    yaw: float  # rad, counter-clockwise from east, (-pi, pi]
+    source: str  # "HDT" | "THS"
+    received_at: float
+    mode: str | None = None  # THS mode A/E/M/S; None for HDT (which has none)
+
+
+@dataclass(frozen=True, slots=True)
+class SpeedReading:
+    """Speed and course over ground from VTG."""
+
+    talker: str
+    speed_mps: float  # [0, SPEED_MAX_MPS]
+    course_deg: float | None  # true course, clockwise from north, [0, 360)
+    mode: str | None  # FAA mode (A, D, E, F, M, P, R, S); None before NMEA 2.3
+    received_at: float
+
+
+@dataclass(frozen=True, slots=True)
+class Rejected:
+    """A line that produced no event, and why."""
+
+    reason: RejectReason
+    detail: str
+    sentence: str  # the address ("GPGGA") when it was read, else ""
+    received_at: float
+
+
+@dataclass(frozen=True, slots=True)
+class Ignored:
+    """A valid sentence of a type this module does not use."""
+
+    sentence_type: str  # "RMC", "GSV", or the whole address of a proprietary one ("PSTI")
+    talker: str  # "" for proprietary sentences
+    received_at: float
+
+
+NmeaEvent = GgaFix | HeadingReading | SpeedReading
+
+
+# --------------------------------------------------------------------------------------------
+# Field layouts from pynmea2 (names -> index), read once.
+
+
+def _layout(cls: type) -> tuple[dict[str, int], int]:
+    fields = cls.fields  # type: ignore[attr-defined]
+    return {f[1]: i for i, f in enumerate(fields)}, len(fields)
+
+
+_GGA, _GGA_NFIELDS = _layout(pynmea2.GGA)  # 14
+_HDT, _HDT_NFIELDS = _layout(pynmea2.HDT)  # 2
+_VTG, _VTG_NFIELDS = _layout(pynmea2.VTG)  # 9 (8 before NMEA 2.3: no mode)
+_THS_NFIELDS: Final = 2
+_GGA_MIN_FIELDS: Final = 12  # through the geoid separation unit
+
+_GGA_TIME = _GGA["timestamp"]
+_GGA_LAT = _GGA["lat"]
+_GGA_LAT_DIR = _GGA["lat_dir"]
+_GGA_LON = _GGA["lon"]
+_GGA_LON_DIR = _GGA["lon_dir"]
+_GGA_QUAL = _GGA["gps_qual"]
+_GGA_SATS = _GGA["num_sats"]
+_GGA_HDOP = _GGA["horizontal_dil"]
+_GGA_ALT = _GGA["altitude"]
+_GGA_ALT_UNITS = _GGA["altitude_units"]
+_GGA_SEP = _GGA["geo_sep"]
+_GGA_SEP_UNITS = _GGA["geo_sep_units"]
+_GGA_AGE = _GGA["age_gps_data"]
+_GGA_STATION = _GGA["ref_station_id"]
+_HDT_HEADING = _HDT["heading"]
+_HDT_TRUE = _HDT["hdg_true"]
+_VTG_TRACK = _VTG["true_track"]
+_VTG_TRACK_SYM = _VTG["true_track_sym"]
+_VTG_MAG_SYM = _VTG["mag_track_sym"]
+_VTG_KTS = _VTG["spd_over_grnd_kts"]
+_VTG_KTS_SYM = _VTG["spd_over_grnd_kts_sym"]
+_VTG_KMH = _VTG["spd_over_grnd_kmph"]
+_VTG_KMH_SYM = _VTG["spd_over_grnd_kmph_sym"]
+_VTG_MODE = _VTG["faa_mode"]
+
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)")
+_LAT = re.compile(r"(\d{2})(\d{2}(?:\.\d*)?)")
+_LON = re.compile(r"(\d{3})(\d{2}(?:\.\d*)?)")
+_TIME = re.compile(r"(\d{2})(\d{2})(\d{2}(?:\.\d*)?)")
+_LINE = re.compile(r"\$[\x20-\x23\x25-\x7e]*")  # printable ASCII, no second '$'
+_TALKER_ADDRESS = re.compile(r"[A-Z]{5}")
+_PROPRIETARY_ADDRESS = re.compile(r"P[A-Z0-9]{1,9}")
+_HEX = "0123456789ABCDEFabcdef"
+_THS_MODES: Final = frozenset("AEMSV")
+_VTG_MODES: Final = frozenset("ADEFMNPRS")
+# Qualities that claim a satellite solution: with 0 satellites in use they are contradictory
+# (hemi.log prints "1,00" while it has no fix; gpsd also reads 0 satellites as no fix).
+# Dead reckoning, manual and simulation need no satellites.
+_SATELLITE_QUALITIES: Final = frozenset(
+    {
+        FixQuality.GPS,
+        FixQuality.DGPS,
+        FixQuality.PPS,
+        FixQuality.RTK_FIXED,
+        FixQuality.RTK_FLOAT,
+        FixQuality.SBAS,
+    }
+)
+
+
+class _FieldError(Exception):
+    """Internal: a field failed; carries the reason (never escapes this module)."""
+
+    def __init__(self, reason: RejectReason, detail: str) -> None:
+        super().__init__(detail)
+        self.reason = reason
+        self.detail = detail
+
+
+def nmea_checksum(body: bytes) -> int:
+    """XOR of the bytes between ``$`` and ``*``.
+
+    Folds the bytes as one big integer (halves XORed together) instead of a Python loop per
+    byte: about 4x faster on an 80-byte sentence.
+    """
+    n = len(body)
+    x = int.from_bytes(body, "little")
+    while n > 1:
+        half = (n + 1) // 2
+        shift = 8 * half
+        x = (x & ((1 << shift) - 1)) ^ (x >> shift)
+        n = half
+    return x
+
+
+def _number(text: str, what: str) -> float:
+    if _NUMBER.fullmatch(text) is None:
+        raise _FieldError(RejectReason.BAD_FIELD, f"{what} {text!r} is not a number")
+    value = float(text)
+    if not math.isfinite(value):
+        raise _FieldError(RejectReason.OUT_OF_RANGE, f"{what} {text!r} overflows")
+    return value
+
+
+def _optional_number(text: str, what: str, low: float, high: float) -> float | None:
+    if not text:
+        return None
+    value = _number(text, what)
+    if not low <= value <= high:
+        raise _FieldError(RejectReason.OUT_OF_RANGE, f"{what} {value} outside [{low}, {high}]")
+    return value
+
+
+def _angle(text: str, direction: str, pattern: re.Pattern[str], limit: float, hemi: str) -> float:
+    """``ddmm.mmmm`` / ``dddmm.mmmm`` plus hemisphere letter to signed degrees."""
+    match = pattern.fullmatch(text)
+    if match is None:
+        raise _FieldError(RejectReason.BAD_FIELD, f"coordinate {text!r} is not d(d)dmm.mmmm")
+    minutes = float(match.group(2))
+    if minutes >= 60.0:
+        raise _FieldError(RejectReason.BAD_FIELD, f"coordinate {text!r} has minutes >= 60")
+    degrees = int(match.group(1)) + minutes / 60.0
+    if degrees > limit:
+        raise _FieldError(RejectReason.OUT_OF_RANGE, f"coordinate {text!r} beyond {limit} deg")
+    if direction == hemi[1]:
+        return -degrees
+    if direction != hemi[0]:
+        raise _FieldError(RejectReason.BAD_FIELD, f"hemisphere {direction!r} is not {hemi}")
+    return degrees
+
+
+def _utc_seconds(text: str) -> float | None:
+    if not text:
+        return None
+    match = _TIME.fullmatch(text)
+    if match is None:
+        raise _FieldError(RejectReason.BAD_FIELD, f"time {text!r} is not hhmmss.ss")
+    hours, minutes = int(match.group(1)), int(match.group(2))
+    seconds = float(match.group(3))
+    leap = hours == 23 and minutes == 59 and seconds < 61.0  # 23:59:60.xx is a leap second
+    if hours > 23 or minutes > 59 or (seconds >= 60.0 and not leap):
+        raise _FieldError(RejectReason.BAD_FIELD, f"time {text!r} is not a UTC time of day")
+    return hours * 3600.0 + minutes * 60.0 + seconds
+
+
+def _heading(text: str) -> float:
+    if not text:
+        raise _FieldError(RejectReason.EMPTY_HEADING, "heading field is empty")
+    value = _number(text, "heading")
+    if not 0.0 <= value <= 360.0:
+        raise _FieldError(RejectReason.OUT_OF_RANGE, f"heading {value} outside [0, 360]")
+    return 0.0 if value >= 360.0 else value + 0.0  # + 0.0 turns -0.0 into 0.0
+
+
+def _decimals(text: str) -> int:
+    dot = text.find(".")
+    return 0 if dot < 0 else len(text) - dot - 1
+
+
+def _check_unit(text: str, expected: str, what: str) -> None:
+    if text and text != expected:
+        raise _FieldError(RejectReason.BAD_FIELD, f"{what} unit {text!r} is not {expected!r}")
+
+
+def _decode_gga(talker: str, f: list[str], received_at: float) -> GgaFix:
+    if not _GGA_MIN_FIELDS <= len(f) <= _GGA_NFIELDS:
+        raise _FieldError(RejectReason.MALFORMED, f"GGA has {len(f)} fields, not 12..14")
+    if len(f) < _GGA_NFIELDS:  # age and station id omitted (Saab R4): read as empty
+        f = f + [""] * (_GGA_NFIELDS - len(f))
+    qual = f[_GGA_QUAL]
+    if not qual:
+        raise _FieldError(RejectReason.NO_FIX, "quality field is empty")
+    if not qual.isdigit() or not qual.isascii():
+        raise _FieldError(RejectReason.BAD_FIELD, f"quality {qual!r} is not a digit")
+    if int(qual) > FixQuality.SBAS:
+        raise _FieldError(RejectReason.OUT_OF_RANGE, f"quality {qual} is not 0..9")
+    quality = FixQuality(int(qual))
+    if quality is FixQuality.INVALID:
+        raise _FieldError(RejectReason.NO_FIX, "quality 0 (no fix)")
+    lat_text, lon_text = f[_GGA_LAT], f[_GGA_LON]
+    if not lat_text or not lon_text:
+        raise _FieldError(RejectReason.ZERO_POSITION, "latitude or longitude is empty")
+    lat = _angle(lat_text, f[_GGA_LAT_DIR], _LAT, 90.0, "NS")
+    lon = _angle(lon_text, f[_GGA_LON_DIR], _LON, 180.0, "EW")
+    if lat == 0.0 and lon == 0.0:
+        raise _FieldError(RejectReason.ZERO_POSITION, "zero-filled position")
+    sats_text = f[_GGA_SATS]
+    satellites: int | None = None
+    if sats_text:
+        if not sats_text.isdigit() or not sats_text.isascii():
+            raise _FieldError(RejectReason.BAD_FIELD, f"satellites {sats_text!r}")
+        satellites = int(sats_text)
+        if satellites > SATELLITES_MAX:
+            raise _FieldError(RejectReason.OUT_OF_RANGE, f"satellites {satellites}")
+        if satellites == 0 and quality in _SATELLITE_QUALITIES:
+            raise _FieldError(RejectReason.NO_SATELLITES, f"quality {quality.name} from 0 sats")
+    _check_unit(f[_GGA_ALT_UNITS], "M", "altitude")
+    _check_unit(f[_GGA_SEP_UNITS], "M", "geoid separation")
+    station = f[_GGA_STATION]
+    if len(station) > STATION_ID_MAX_LEN:
+        raise _FieldError(RejectReason.BAD_FIELD, f"station id {station!r} is too long")
+    return GgaFix(
+        talker=talker,
+        utc_seconds=_utc_seconds(f[_GGA_TIME]),
+        latitude_deg=lat,
+        longitude_deg=lon,
+        altitude_m=_optional_number(f[_GGA_ALT], "altitude", *ALTITUDE_RANGE_M),
+        geoid_separation_m=_optional_number(
+            f[_GGA_SEP], "geoid separation", *GEOID_SEPARATION_RANGE_M
+        ),
+        quality=quality,
+        satellites=satellites,
+        hdop=_optional_number(f[_GGA_HDOP], "HDOP", 0.0, HDOP_MAX),
+        correction_age_s=_optional_number(f[_GGA_AGE], "correction age", 0.0, CORRECTION_AGE_MAX_S),
+        station_id=station or None,
+        received_at=received_at,
+    )
+
+
+def _decode_hdt(talker: str, f: list[str], received_at: float) -> HeadingReading:
+    if len(f) != _HDT_NFIELDS:
+        raise _FieldError(RejectReason.MALFORMED, f"HDT has {len(f)} fields, not {_HDT_NFIELDS}")
+    heading = _heading(f[_HDT_HEADING])
+    if f[_HDT_TRUE] != "T":
+        raise _FieldError(RejectReason.BAD_FIELD, f"HDT reference {f[_HDT_TRUE]!r} is not 'T'")
+    return HeadingReading(talker, heading, heading_deg_to_yaw(heading), "HDT", received_at)
+
+
+def _decode_ths(talker: str, f: list[str], received_at: float) -> HeadingReading:
+    if len(f) != _THS_NFIELDS:
+        raise _FieldError(RejectReason.MALFORMED, f"THS has {len(f)} fields, not {_THS_NFIELDS}")
+    mode = f[1]
+    if len(mode) != 1 or mode not in _THS_MODES:
+        raise _FieldError(RejectReason.BAD_FIELD, f"THS mode {mode!r} is not one of AEMSV")
+    if mode == "V":
+        raise _FieldError(RejectReason.INVALID_HEADING_MODE, "THS mode V (invalid)")
+    heading = _heading(f[0])
+    return HeadingReading(talker, heading, heading_deg_to_yaw(heading), "THS", received_at, mode)
+
+
+def _decode_vtg(talker: str, f: list[str], received_at: float) -> SpeedReading:
+    if len(f) not in (_VTG_NFIELDS - 1, _VTG_NFIELDS):
+        raise _FieldError(RejectReason.MALFORMED, f"VTG has {len(f)} fields, not 8 or 9")
+    mode: str | None = None
+    if len(f) == _VTG_NFIELDS:
+        mode = f[_VTG_MODE]
+        if len(mode) != 1 or mode not in _VTG_MODES:
+            raise _FieldError(RejectReason.BAD_FIELD, f"VTG mode {mode!r} is not a FAA mode")
+        if mode == "N":
+            raise _FieldError(RejectReason.INVALID_SPEED_MODE, "VTG mode N (not valid)")
+    # A pre-2.3 VTG without unit letters ("054.7,034.4,005.5,010.2") fails here, on purpose.
+    _check_unit(f[_VTG_TRACK_SYM], "T", "course")
+    _check_unit(f[_VTG_MAG_SYM], "M", "magnetic course")
+    _check_unit(f[_VTG_KTS_SYM], "N", "speed")
+    _check_unit(f[_VTG_KMH_SYM], "K", "speed")
+    kmh, kts = f[_VTG_KMH], f[_VTG_KTS]
+    # km/h unless the knots field is printed with more decimals ("0.12,N,0.2,K": 0.005 m/s
+    # resolution in knots against 0.028 m/s in km/h; gpsd reads the knots there too).
+    if kmh and not (kts and _decimals(kts) > _decimals(kmh)):
+        speed = _number(kmh, "speed km/h") * KMH_MPS
+    elif kts:
+        speed = _number(kts, "speed knots") * KNOT_MPS
+    else:
+        raise _FieldError(RejectReason.EMPTY_SPEED, "VTG has no speed")
+    if not 0.0 <= speed <= SPEED_MAX_MPS:
+        raise _FieldError(RejectReason.OUT_OF_RANGE, f"speed {speed} m/s")
+    course: float | None = None
+    if f[_VTG_TRACK]:
+        course = _number(f[_VTG_TRACK], "course")
+        if not 0.0 <= course <= 360.0:
+            raise _FieldError(RejectReason.OUT_OF_RANGE, f"course {course} outside [0, 360]")
+        course = 0.0 if course >= 360.0 else course + 0.0
+    return SpeedReading(talker, speed + 0.0, course, mode, received_at)
+
+
+_DECODERS: Final[dict[str, Callable[[str, list[str], float], NmeaEvent]]] = {
+    "GGA": _decode_gga,
+    "HDT": _decode_hdt,
+    "THS": _decode_ths,
+    "VTG": _decode_vtg,
+}
+
+
+def decode_sentence(
+    line: str, received_at: float
+) -> GgaFix | HeadingReading | SpeedReading | Rejected | Ignored:
+    """Decode one line ``$...*hh`` (a trailing CR/LF is allowed). Never raises."""
+    text = line.rstrip("\r\n")
+    if _LINE.fullmatch(text) is None:
+        return Rejected(RejectReason.MALFORMED, "not a printable ASCII $-line", "", received_at)
+    star = text.rfind("*")
+    if star < 0:
+        return Rejected(RejectReason.NO_CHECKSUM, "no *hh checksum", "", received_at)
+    body = text[1:star]
+    digits = text[star + 1 :]
+    if (
+        len(digits) != 2
+        or digits[0] not in _HEX
+        or digits[1] not in _HEX
+        or "*" in body
+        or len(body) < 2
+    ):
+        return Rejected(RejectReason.MALFORMED, "checksum is not *hh", "", received_at)
+    if int(digits, 16) != nmea_checksum(body.encode("ascii")):
+        return Rejected(RejectReason.BAD_CHECKSUM, "checksum mismatch", "", received_at)
+    fields = body.split(",")
+    address = fields[0]
+    if _TALKER_ADDRESS.fullmatch(address) is None or address[0] == "P":
+        if _PROPRIETARY_ADDRESS.fullmatch(address) is not None:
+            return Ignored(address, "", received_at)
+        return Rejected(RejectReason.MALFORMED, f"bad address {address!r}", "", received_at)
+    talker, kind = address[:2], address[2:]
+    decoder = _DECODERS.get(kind)
+    if decoder is None:
+        return Ignored(kind, talker, received_at)
+    try:
+        return decoder(talker, fields[1:], received_at)
+    except _FieldError as err:
+        return Rejected(err.reason, err.detail, address, received_at)
+
+
+# --------------------------------------------------------------------------------------------
+# The framer.
+
+_HUNT: Final = 0  # looking for '$'
+_LINE_STATE: Final = 1  # inside a line
+_DISCARD: Final = 2  # inside an overlong line: drop until '$' or CR/LF
+
+_STOP = re.compile(rb"[^\x20-\x23\x25-\x7e]")  # ends or breaks a line: $, CR, LF, non-printable
+_RESYNC = re.compile(rb"[$\r\n]")
+_DOLLAR, _CR, _LF = 0x24, 0x0D, 0x0A
+
+_ACCEPTED_KEYS: Final = ("GGA", "HDT", "THS", "VTG")
+
+
+def _non_terminator_count(segment: bytes) -> int:
+    return len(segment) - segment.count(b"\r") - segment.count(b"\n")
+
+
+class NmeaReceiver:
+    """Bytes in, decoded GGA/HDT/THS/VTG events out. See the module docstring.
+
+    ``stats`` keys: ``accepted.<GGA|HDT|THS|VTG>``, ``rejected.<RejectReason>``,
+    ``ignored.<type>`` (at most 64 distinct types, then ``ignored.OTHER``), ``lines``
+    (lines framed, including rejected ones) and ``bytes_discarded`` (bytes outside any line,
+    CR/LF excluded, plus the bytes of overlong lines).
+    """
+
+    __slots__ = ("_buf", "_counts", "_last_rejected", "_max", "_state")
+
+    def __init__(self, *, max_line_length: int = DEFAULT_MAX_LINE_LENGTH) -> None:
+        if isinstance(max_line_length, bool) or not isinstance(max_line_length, int):
+            raise NmeaFormatError(f"max_line_length must be an int, got {max_line_length!r}")
+        if max_line_length < _MIN_LINE_LENGTH:
+            raise NmeaFormatError(
+                f"max_line_length must be >= {_MIN_LINE_LENGTH}, got {max_line_length}"
+            )
+        self._max = max_line_length
+        self._state = _HUNT
+        self._buf = bytearray()
+        self._counts: dict[str, int] = {f"accepted.{k}": 0 for k in _ACCEPTED_KEYS}
+        self._counts.update({f"rejected.{r.value}": 0 for r in RejectReason})
+        self._counts["lines"] = 0
+        self._counts["bytes_discarded"] = 0
+        self._last_rejected: Rejected | None = None
+
+    @property
+    def max_line_length(self) -> int:
+        return self._max
+
+    @property
+    def last_rejected(self) -> Rejected | None:
+        """The most recent rejection, for logging (None until one happens)."""
+        return self._last_rejected
+
+    @property
+    def stats(self) -> Mapping[str, int]:
+        """A read-only snapshot of the counters."""
+        return MappingProxyType(dict(self._counts))
+
+    def feed(self, data: bytes, received_at: float) -> list[NmeaEvent]:
+        """Consume a chunk; return the events of the lines it completed, in order."""
+        events: list[NmeaEvent] = []
+        buf = self._buf
+        n = len(data)
+        pos = 0
+        while pos < n:
+            if self._state == _HUNT:
+                start = data.find(b"$", pos)
+                if start < 0:
+                    self._counts["bytes_discarded"] += _non_terminator_count(data[pos:])
+                    break
+                if start > pos:
+                    self._counts["bytes_discarded"] += _non_terminator_count(data[pos:start])
+                buf.clear()
+                buf.append(_DOLLAR)
+                self._state = _LINE_STATE
+                pos = start + 1
+            elif self._state == _LINE_STATE:
+                match = _STOP.search(data, pos)
+                end = n if match is None else match.start()
+                if len(buf) + (end - pos) > self._max:
+                    self._reject(
+                        Rejected(RejectReason.TOO_LONG, f"over {self._max} chars", "", received_at)
+                    )
+                    self._counts["bytes_discarded"] += len(buf)
+                    buf.clear()
+                    self._state = _DISCARD
+                    continue
+                buf += data[pos:end]
+                if match is None:
+                    break
+                stop = data[end]
+                if stop in (_CR, _LF):
+                    self._emit(events, terminated=True, received_at=received_at)
+                    self._state = _HUNT
+                    pos = end + 1
+                elif stop == _DOLLAR:
+                    self._emit(events, terminated=False, received_at=received_at)
+                    buf.clear()
+                    buf.append(_DOLLAR)
+                    pos = end + 1
+                else:  # binary byte: the line is broken; HUNT will count the byte
+                    self._emit(events, terminated=False, received_at=received_at)
+                    self._state = _HUNT
+                    pos = end
+            else:  # _DISCARD
+                match = _RESYNC.search(data, pos)
+                end = n if match is None else match.start()
+                self._counts["bytes_discarded"] += end - pos
+                if match is None:
+                    break
+                self._state = _HUNT  # HUNT starts a new line at '$' or skips the CR/LF
+                pos = end
+        return events
+
+    def flush(self, received_at: float) -> list[NmeaEvent]:
+        """End of stream: decide the pending unterminated line (if any) and reset."""
+        events: list[NmeaEvent] = []
+        if self._state == _LINE_STATE:
+            self._emit(events, terminated=False, received_at=received_at)
+        self._state = _HUNT
+        self._buf.clear()
+        return events
+
+    def _reject(self, rejected: Rejected) -> None:
+        self._counts["lines"] += 1
+        self._counts[f"rejected.{rejected.reason.value}"] += 1
+        self._last_rejected = rejected
+
+    def _emit(self, events: list[NmeaEvent], *, terminated: bool, received_at: float) -> None:
+        buf = self._buf
+        if not terminated and (len(buf) < 4 or buf[-3] != 0x2A):  # no "*hh" at the end
+            detail = "truncated: no terminator and no *hh"
+            self._reject(Rejected(RejectReason.MALFORMED, detail, "", received_at))
+            return
+        result = decode_sentence(buf.decode("ascii"), received_at)
+        if isinstance(result, Rejected):
+            self._reject(result)
+            return
+        self._counts["lines"] += 1
+        if isinstance(result, Ignored):
+            key = f"ignored.{result.sentence_type}"
+            if key not in self._counts:
+                ignored = sum(1 for k in self._counts if k.startswith("ignored."))
+                if ignored >= _MAX_IGNORED_KEYS:
+                    key = "ignored.OTHER"
+            self._counts[key] = self._counts.get(key, 0) + 1
+            return
+        kind = (
+            result.source
+            if isinstance(result, HeadingReading)
+            else ("GGA" if isinstance(result, GgaFix) else "VTG")
+        )
+        self._counts[f"accepted.{kind}"] += 1
+        events.append(result)
+
+
+# --------------------------------------------------------------------------------------------
+# Writers, for the simulator and the tests.
+
+_TALKER = re.compile(r"[A-Z]{2}")
+_BODY = re.compile(r"[\x20-\x23\x25-\x29\x2b-\x7e]+")  # printable, no '$' or '*'
+
+
+def with_checksum(body: str) -> str:
+    """``body`` (between ``$`` and ``*``) to a complete line ``$body*hh\\r\\n``."""
+    if _BODY.fullmatch(body) is None:
+        raise NmeaFormatError(f"NMEA body must be printable ASCII without '$' or '*': {body!r}")
+    return f"${body}*{nmea_checksum(body.encode('ascii')):02X}\r\n"
+
+
+def _finite(value: float, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise NmeaFormatError(f"{what} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _check_talker(talker: str) -> None:
+    if _TALKER.fullmatch(talker) is None:
+        raise NmeaFormatError(f"talker must be two upper-case letters, got {talker!r}")
+
+
+def _coordinate(value_deg: float, limit: float, width: int, hemi: str, decimals: int) -> str:
+    value_deg = _finite(value_deg, "coordinate")
+    if abs(value_deg) > limit:
+        raise NmeaFormatError(f"coordinate {value_deg} beyond +-{limit} deg")
+    scale = 10**decimals
+    # Integer units of 10^-decimals minutes, so rounding 59.99999999' carries into the degrees.
+    total = round(abs(value_deg) * 60.0 * scale)
+    degrees, rest = divmod(total, 60 * scale)
+    minutes_int, minutes_frac = divmod(rest, scale)
+    frac = f".{minutes_frac:0{decimals}d}" if decimals > 0 else ""
+    letter = hemi[1] if value_deg < 0.0 and total > 0 else hemi[0]
+    return f"{degrees:0{width}d}{minutes_int:02d}{frac},{letter}"
+
+
+def _time_of_day(utc_seconds: float | None) -> str:
+    if utc_seconds is None:
+        return ""
+    utc_seconds = _finite(utc_seconds, "utc_seconds")
+    if not 0.0 <= utc_seconds < 86401.0:
+        raise NmeaFormatError(f"utc_seconds {utc_seconds} outside [0, 86401)")
+    # Never round a normal second into a leap second (or a leap second into the next day).
+    limit = 8_639_999 if utc_seconds < 86400.0 else 8_640_099
+    centis = min(round(utc_seconds * 100.0), limit)
+    if centis >= 8_640_000:
+        return f"235960.{centis - 8_640_000:02d}"
+    hours, rest = divmod(centis, 360_000)
+    minutes, rest = divmod(rest, 6000)
+    return f"{hours:02d}{minutes:02d}{rest // 100:02d}.{rest % 100:02d}"
+
+
+def _optional(value: float | None, what: str, fmt: str) -> str:
+    return "" if value is None else format(_finite(value, what), fmt)
+
+
+def format_gga(
+    *,
+    latitude_deg: float,
+    longitude_deg: float,
+    utc_seconds: float | None,
+    quality: FixQuality | int = FixQuality.RTK_FIXED,
+    satellites: int | None = 12,
+    hdop: float | None = 0.8,
+    altitude_m: float | None = 0.0,
+    geoid_separation_m: float | None = 0.0,
+    correction_age_s: float | None = None,
+    station_id: str | None = None,
+    talker: str = "GP",
+    decimals: int = 7,
+) -> str:
+    """A GGA line from degrees, metres and seconds.
+
+    ``decimals`` minute digits: 7 gives 1e-7' = 0.19 mm of latitude (rounding <= 8.4e-10 deg).
+    """
+    _check_talker(talker)
+    if not 0 <= decimals <= 10:
+        raise NmeaFormatError(f"decimals must be 0..10, got {decimals}")
+    if isinstance(quality, bool) or not 0 <= int(quality) <= 9:
+        raise NmeaFormatError(f"quality must be 0..9, got {quality!r}")
+    if satellites is not None and not 0 <= satellites <= 99:
+        raise NmeaFormatError(f"satellites must be 0..99, got {satellites}")
+    if hdop is not None and _finite(hdop, "hdop") < 0.0:
+        raise NmeaFormatError(f"hdop must be >= 0, got {hdop}")
+    if correction_age_s is not None and _finite(correction_age_s, "correction_age_s") < 0.0:
+        raise NmeaFormatError(f"correction_age_s must be >= 0, got {correction_age_s}")
+    if station_id is not None and re.fullmatch(r"[0-9A-Za-z]{1,16}", station_id) is None:
+        raise NmeaFormatError(f"station_id must be 1..16 letters or digits, got {station_id!r}")
+    fields = [
+        f"{talker}GGA",
+        _time_of_day(utc_seconds),
+        _coordinate(latitude_deg, 90.0, 2, "NS", decimals),
+        _coordinate(longitude_deg, 180.0, 3, "EW", decimals),
+        str(int(quality)),
+        "" if satellites is None else f"{satellites:02d}",
+        _optional(hdop, "hdop", ".2f"),
+        _optional(altitude_m, "altitude_m", ".4f"),
+        "M",
+        _optional(geoid_separation_m, "geoid_separation_m", ".4f"),
+        "M",
+        _optional(correction_age_s, "correction_age_s", ".1f"),
+        station_id or "",
+    ]
+    return with_checksum(",".join(fields))
+
+
+def _heading_text(heading_deg: float, decimals: int) -> str:
+    heading = math.fmod(_finite(heading_deg, "heading_deg"), 360.0)
+    if heading < 0.0:
+        heading += 360.0
+    text = f"{heading:.{decimals}f}"
+    return f"{0.0:.{decimals}f}" if float(text) >= 360.0 else text
+
+
+def format_hdt(heading_deg: float, *, talker: str = "GP", decimals: int = 3) -> str:
+    """An HDT line; the heading (degrees clockwise from north) is normalised to [0, 360)."""
+    _check_talker(talker)
+    return with_checksum(f"{talker}HDT,{_heading_text(heading_deg, decimals)},T")
+
+
+def format_ths(
+    heading_deg: float, *, mode: str = "A", talker: str = "GN", decimals: int = 3
+) -> str:
+    """A THS line with mode A/E/M/S/V."""
+    _check_talker(talker)
+    if mode not in _THS_MODES or len(mode) != 1:
+        raise NmeaFormatError(f"THS mode must be one of AEMSV, got {mode!r}")
+    return with_checksum(f"{talker}THS,{_heading_text(heading_deg, decimals)},{mode}")
+
+
+def format_vtg(
+    speed_mps: float,
+    course_deg: float | None,
+    *,
+    mode: str | None = "A",
+    talker: str = "GP",
+    decimals: int = 4,
+) -> str:
+    """A VTG line: course true (magnetic left empty), speed in knots and km/h."""
+    _check_talker(talker)
+    speed = _finite(speed_mps, "speed_mps")
+    if not 0.0 <= speed <= SPEED_MAX_MPS:
+        raise NmeaFormatError(f"speed_mps must be in [0, {SPEED_MAX_MPS}], got {speed}")
+    if mode is not None and (len(mode) != 1 or mode not in _VTG_MODES):
+        raise NmeaFormatError(f"VTG mode must be a FAA mode letter, got {mode!r}")
+    course = "" if course_deg is None else _heading_text(course_deg, 2)
+    fields = [
+        f"{talker}VTG",
+        course,
+        "T",
+        "",
+        "M",
+        f"{speed / KNOT_MPS:.{decimals}f}",
+        "N",
+        f"{speed / KMH_MPS:.{decimals}f}",
+        "K",
+    ]
+    if mode is not None:
+        fields.append(mode)
+    return with_checksum(",".join(fields))
