@@ -330,6 +330,10 @@ class SupervisorInputs:
     Flags are read fail-safe where a missing value is possible: ``encoder_valid``,
     ``autosteer_available``, ``path_loaded`` and ``h5_ok`` must be true to be healthy;
     ``can_state``/``path_status`` outside their enums count as unknown (a fault).
+
+    The law's refusal maps onto two fields: ``law_speed_too_low`` is True when the law refuses
+    *only* because the speed is too low (laws' ``CannotCommand.SPEED_TOO_LOW``: HOLD, no fault),
+    and ``law_cannot_command`` carries any other refusal reason (a fault), None otherwise.
     """
 
     gnss_at: float | None
