@@ -672,6 +672,19 @@ def test_engage_rechecks_the_inputs_at_request_time() -> None:
     assert res.reasons[0].startswith("ready")
 
 
+def test_engage_in_standby_waits_for_the_tick_that_says_ready() -> None:
+    sup = Supervisor()
+    n = round(TH.fix_debounce / DT)
+    for k in range(n):  # the last tick is one period short of the debounce
+        t = k * DT
+        assert sup.step(healthy(t), t).faults == {Fault.FIX_UNSETTLED}
+    res = sup.request_engage(n * DT)  # settled by now, but the mode is still STANDBY
+    assert not res.accepted
+    assert res.faults == frozenset()
+    assert "wait for READY" in res.reasons[0]
+    assert sup.step(healthy(n * DT), n * DT).mode is R
+
+
 def test_engage_with_a_bad_time_is_rejected() -> None:
     sup, _ = ready_supervisor()
     res = sup.request_engage(math.nan)
