@@ -76,7 +76,8 @@ and ``cannot_command`` says why (checked in this order):
   (this is the spec's |alpha| < min_alpha plus the physically impossible negative side).
 - TURN_RADIUS_SINGULAR (backstepping): |1 - gamma Ty| < min_turn_factor, T as far sideways as
   the relative turning radius v / omega_bar: no orientation satisfies Cond01.
-- NON_FINITE_RESULT: defensive; an intermediate overflowed to NaN.
+- NON_FINITE_RESULT: huge-but-finite inputs overflowed an intermediate (alpha, gamma, y_T,
+  the command) to inf/NaN. Diagnostics never carry inf/NaN either (replaced by None).
 
 The output is saturated to +-max_angle (``saturated`` True, ``unsaturated`` kept). The
 formulas are 2 pi-periodic in theta~ and the convergence claims hold for |theta~| < pi/2.
@@ -304,7 +305,35 @@ class SteeringCommand:
 # Shared pieces
 
 
+def _finite_or_none(value: float | None) -> float | None:
+    return value if value is None or math.isfinite(value) else None
+
+
+def _diagnostics_finite(d: LawDiagnostics) -> bool:
+    values = (
+        d.tool_lateral,
+        d.desired_lateral,
+        d.tracking_error,
+        d.theta_desired,
+        d.e_theta,
+        d.alpha,
+        d.gamma,
+    )
+    return all(v is None or math.isfinite(v) for v in values)
+
+
 def _refuse(law: LawName, reason: CannotCommand, diagnostics: LawDiagnostics) -> SteeringCommand:
+    if not _diagnostics_finite(diagnostics):
+        # Huge-but-finite inputs can overflow an intermediate; never hand inf/NaN out.
+        diagnostics = LawDiagnostics(
+            tool_lateral=_finite_or_none(diagnostics.tool_lateral),
+            desired_lateral=_finite_or_none(diagnostics.desired_lateral),
+            tracking_error=_finite_or_none(diagnostics.tracking_error),
+            theta_desired=_finite_or_none(diagnostics.theta_desired),
+            e_theta=_finite_or_none(diagnostics.e_theta),
+            alpha=_finite_or_none(diagnostics.alpha),
+            gamma=_finite_or_none(diagnostics.gamma),
+        )
     return SteeringCommand(
         law=law,
         angle=None,
@@ -318,7 +347,7 @@ def _refuse(law: LawName, reason: CannotCommand, diagnostics: LawDiagnostics) ->
 def _finish(
     law: LawName, unsaturated: float, limits: SteeringLimits, diagnostics: LawDiagnostics
 ) -> SteeringCommand:
-    if not math.isfinite(unsaturated):
+    if not (math.isfinite(unsaturated) and _diagnostics_finite(diagnostics)):
         return _refuse(law, CannotCommand.NON_FINITE_RESULT, diagnostics)
     limit = limits.max_angle
     angle = min(max(unsaturated, -limit), limit)
@@ -539,8 +568,11 @@ def _response(kp: float, kd: float, initial: float) -> Callable[[float], float]:
     def over(s: float) -> float:
         slow = math.exp((b - a) * s)  # e^{-a s} e^{b s}, b < a
         fast = math.exp(-(a + b) * s)
-        # e^{-a s} sinh(b s) / b = fast * expm1(2 b s) / (2 b): no cancellation for small b.
-        return initial * (0.5 * (slow + fast) + a * fast * math.expm1(2.0 * b * s) / (2.0 * b))
+        # e^{-a s} sinh(b s) / b = (slow - fast) / (2 b); for small b s that difference
+        # cancels, so use fast * expm1(2 b s) there (expm1 alone would overflow for large s).
+        two_bs = 2.0 * b * s
+        odd = fast * math.expm1(two_bs) if two_bs < 1.0 else slow - fast
+        return initial * (0.5 * (slow + fast) + a * odd / (2.0 * b))
 
     return over
 
