@@ -1,0 +1,154 @@
+"""The ``implementd`` command line: one entry point, one subcommand per job.
+
+Errors the user can fix (a bad file, a bad key) print one line naming the problem and exit 2;
+nothing here prints a traceback for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+from implementd.errors import ImplementdError
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def default_scenario_dir() -> Path:
+    for candidate in (REPO_ROOT / "config" / "scenarios", Path.cwd() / "config" / "scenarios"):
+        if candidate.is_dir():
+            return candidate
+    return Path("config/scenarios")
+
+
+def _law_names() -> list[str]:
+    from implementd.laws import LawName
+
+    return [law.value for law in LawName]
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from implementd.geometry import ImplementGeometry
+    from implementd.laws import LawName
+    from implementd.sim.offline import error_stats, simulate, tool_errors
+    from implementd.sim.scenario import Run, load_scenario
+    from implementd.telemetry import write_telemetry
+
+    scenario = load_scenario(args.scenario)
+    if args.seed is not None:
+        scenario = replace(scenario, sensors=replace(scenario.sensors, seed=args.seed))
+    runs = list(scenario.runs)
+    if args.law is not None:
+        law = LawName(args.law)
+        chosen = [run for run in runs if run.law is law]
+        runs = chosen or [Run(law, runs[0].implement)]
+    if args.ts is not None or args.ty is not None:
+        runs = [
+            Run(
+                run.law,
+                ImplementGeometry(
+                    args.ts if args.ts is not None else run.implement.ts,
+                    args.ty if args.ty is not None else run.implement.ty,
+                    "cli",
+                ),
+            )
+            for run in runs
+        ]
+        runs = list(dict.fromkeys(runs))
+    print(f"scenario {scenario.name}: {scenario.description}")
+    print(f"{'law':<18} {'Ts':>6} {'Ty':>6} {'median':>8} {'p95':>8} {'max':>8}  {'end':<10} hold-ticks")
+    for run in runs:
+        result = simulate(scenario, run)
+        stats = error_stats(tool_errors(result))
+        print(
+            f"{run.law.value:<18} {run.implement.ts:>+6.2f} {run.implement.ty:>+6.2f} "
+            f"{stats.median:>8.3f} {stats.p95:>8.3f} {stats.max:>8.3f}  "
+            f"{'ok' if result.completed else result.stop_reason:<10} {result.cannot_command_ticks}"
+        )
+        if args.out is not None:
+            out = Path(args.out)
+            if len(runs) > 1:
+                out = out.with_name(f"{out.stem}-{run.law.value}-ts{run.implement.ts:+.2f}{out.suffix or '.csv'}")
+            write_telemetry(out, result.rows, result.meta)
+            print(f"  telemetry: {out}")
+    print("|y_T| in metres (exact projection of the implement point onto the path)")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from implementd.report import write_report
+
+    for written in write_report(args.files, args.output):
+        print(written)
+    return 0
+
+
+def _cmd_paper(args: argparse.Namespace) -> int:
+    from implementd.report import write_report
+    from implementd.sim.experiments import format_tables, reproduce
+    from implementd.telemetry import write_telemetry
+
+    out = Path(args.out)
+    reproduction = reproduce(Path(args.scenarios), progress=lambda text: print(f"  running {text}", file=sys.stderr))
+    groups = {
+        "field": reproduction.field_runs,
+        "convergence": reproduction.convergence_runs,
+        "ts-sweep": reproduction.sweep_runs,
+    }
+    for group, results in groups.items():
+        files = []
+        for result in results:
+            file = out / group / f"{result.run.law.value}-ts{result.run.implement.ts:+.2f}.csv"
+            write_telemetry(file, result.rows, result.meta)
+            files.append(file)
+        if files:
+            write_report(files, out / group / "figures")
+    print(format_tables(reproduction))
+    print(f"\ntelemetry and figures in {out}/")
+    return 0 if all(check.passed for check in reproduction.checks) or not args.strict else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="implementd", description=__doc__.splitlines()[0] if __doc__ else None)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("sim", help="run a scenario in the offline simulator")
+    sim.add_argument("scenario", help="scenario TOML file (see config/scenarios)")
+    sim.add_argument("--law", choices=_law_names(), help="run only this law")
+    sim.add_argument("--ts", type=float, help="implement Ts (m, > 0 ahead of the rear axle)")
+    sim.add_argument("--ty", type=float, help="implement Ty (m, > 0 left of the rear axle)")
+    sim.add_argument("--seed", type=int, help="override the sensors' random seed")
+    sim.add_argument("--out", help="telemetry CSV (one file per run, suffixed, when several)")
+    sim.set_defaults(handler=_cmd_sim)
+
+    report = sub.add_parser("report", help="draw the paper's figures from telemetry CSV files")
+    report.add_argument("files", nargs="+", help="telemetry CSV files")
+    report.add_argument("-o", "--output", required=True, help="directory for the PNG figures")
+    report.set_defaults(handler=_cmd_report)
+
+    paper = sub.add_parser("paper", help="reproduce the paper's experiments in the simulator")
+    paper.add_argument("--scenarios", default=str(default_scenario_dir()), help="scenario directory")
+    paper.add_argument("--out", default="out/paper", help="directory for telemetry and figures")
+    paper.add_argument("--strict", action="store_true", help="exit 1 when a claim of the paper is not reproduced")
+    paper.set_defaults(handler=_cmd_paper)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result: int = args.handler(args)
+    except ImplementdError as err:
+        print(f"implementd: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main())
