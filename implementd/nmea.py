@@ -482,10 +482,13 @@ def _decode_vtg(talker: str, f: list[str], received_at: float) -> SpeedReading:
     kmh, kts = f[_VTG_KMH], f[_VTG_KTS]
     # km/h unless the knots field is printed with more decimals ("0.12,N,0.2,K": 0.005 m/s
     # resolution in knots against 0.028 m/s in km/h; gpsd reads the knots there too).
-    if kmh and not (kts and _decimals(kts) > _decimals(kmh)):
-        speed = _number(kmh, "speed km/h") * KMH_MPS
-    elif kts:
-        speed = _number(kts, "speed knots") * KNOT_MPS
+    # Both fields must parse when present, whichever is used.
+    speed_kmh = _number(kmh, "speed km/h") * KMH_MPS if kmh else None
+    speed_kts = _number(kts, "speed knots") * KNOT_MPS if kts else None
+    if speed_kmh is not None and (speed_kts is None or _decimals(kts) <= _decimals(kmh)):
+        speed = speed_kmh
+    elif speed_kts is not None:
+        speed = speed_kts
     else:
         raise _FieldError(RejectReason.EMPTY_SPEED, "VTG has no speed")
     if not 0.0 <= speed <= SPEED_MAX_MPS:
