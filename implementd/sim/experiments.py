@@ -5,11 +5,18 @@ paper's settings), ``convergence`` (1 m initial implement offset on a straight) 
 (backstepping, Ty = -0.5 m, Ts from -2 to 2 m). :func:`reproduce` runs them and checks the
 paper's claims against the numbers; the checks are reported, never tuned for.
 
-Theoretical convergence distance: linearised on a straight, the classical family regulates
-y'' + Kd y' + Kp y = 0 and backstepping y_T'' + k_theta y_T' + k_theta k_y y_T = 0 (conventions.md),
-so with Kd = k_theta and Kp = k_theta k_y both have the same closed-form response from
-y(0) = 1 m, y'(0) = 0; the distance is the last s at which that response is outside 5 cm
-(:func:`implementd.laws.theoretical_settling_distance`).
+Theoretical convergence distance, two ways:
+
+- as the paper (and conventions.md) linearise: the classical family regulates
+  y'' + Kd y' + Kp y = 0 and backstepping y_T'' + k_theta y_T' + k_theta k_y y_T = 0, so with
+  Kd = k_theta and Kp = k_theta k_y both have the same response from 1 m (zero slope); the
+  distance is the last s at which it is outside 5 cm
+  (:func:`implementd.laws.theoretical_settling_distance`);
+- keeping the implement in the linearisation (:func:`linear_tool_settling`), on a straight with
+  small angles: y_T = e + Ts theta~ for the classical family (e = y - y_d regulated as above) and,
+  for backstepping, y_T' = theta~ + Ts theta~' with theta~' = -k_theta (theta~ + k_y y_T), i.e.
+  y_T'' + k_theta (1 + k_y Ts) y_T' + k_theta k_y y_T = 0: the alpha gamma Ts term the paper
+  neglects scales the damping by (1 + k_y Ts), 0.475 for the paper's Ts = -2.5 m.
 """
 
 from __future__ import annotations
@@ -19,18 +26,53 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import expm
 
-from implementd.laws import LawName, theoretical_settling_distance
+from implementd.laws import Gains, LawName, theoretical_settling_distance
 from implementd.sim.offline import (
     ErrorStats,
     RunResult,
     error_stats,
+    recovery_distance,
     settling_distance,
     simulate,
     stats_by_segment,
     tool_errors,
 )
 from implementd.sim.scenario import Scenario, load_scenario
+
+
+def linear_tool_settling(
+    law: LawName, gains: Gains, ts: float, *, initial: float = 1.0, band: float = 0.05
+) -> float | None:
+    """Distance until the linearised implement error stays within ``band`` (None: never).
+
+    States (x1, theta~) on a straight from x1 = ``initial``, theta~ = 0, integrated exactly
+    (matrix exponential) on a 1 cm grid; see the module docstring for the two systems.
+    """
+    if law is LawName.CLASSICAL:
+        return None  # O is regulated to the line, so y_T tends to Ty, not to 0
+    if law is LawName.BACKSTEPPING:
+        k_y, k_t = gains.backstepping.k_y, gains.backstepping.k_theta
+        system = np.array([[-ts * k_t * k_y, 1.0 - ts * k_t], [-k_t * k_y, -k_t]])
+        output = np.array([1.0, 0.0])
+    else:
+        kp, kd = gains.classical.kp, gains.classical.kd
+        system = np.array([[0.0, 1.0], [-kp, -kd]])
+        output = np.array([1.0, ts])
+    if np.max(np.linalg.eigvals(system).real) >= 0.0:
+        return None
+    step = 0.01
+    transition = expm(system * step)
+    state = np.array([initial, 0.0])
+    last_outside = 0.0
+    for index in range(1, 100_000):
+        state = transition @ state
+        if abs(float(output @ state)) >= band:
+            last_outside = index * step
+        elif index * step > last_outside + 200.0:
+            break
+    return last_outside
 
 
 @dataclass(frozen=True, slots=True)
@@ -177,14 +219,30 @@ def format_tables(reproduction: Reproduction) -> str:
         "",
         "Distance driven until |y_T| stays within 5 cm, from a 1 m initial implement offset on a straight:",
         "",
-        "| law | simulated | theoretical (linearised, same gains) |",
-        "|---|---|---|",
+        "| law | simulated | linearised as the paper (Ts neglected) | linearised with Ts |",
+        "|---|---|---|---|",
     ]
+    gains = reproduction.field.gains
     for result in reproduction.convergence_runs:
-        lines.append(
-            f"| {result.run.law.value} | {_fmt_distance(settling_distance(result))} | "
-            f"{reproduction.theoretical_distance:.1f} m |"
-        )
+        law = result.run.law
+        paper = "never (y_T -> Ty)" if law is LawName.CLASSICAL else f"{reproduction.theoretical_distance:.1f} m"
+        with_ts = _fmt_distance(linear_tool_settling(law, gains, result.run.implement.ts))
+        lines.append(f"| {law.value} | {_fmt_distance(settling_distance(result))} | {paper} | {with_ts} |")
+    after = [(seg_index, seg) for seg_index, seg in enumerate(names) if seg_index > 0 and names[seg_index - 1].startswith("C")]
+    if after:
+        lines += [
+            "",
+            "Recovery after each curve: distance into the next straight until |y_T| stays within 5 cm:",
+            "",
+            "| law | " + " | ".join(f"{names[i - 1]} -> {seg}" for i, seg in after) + " |",
+            "|---|" + "---|" * len(after),
+        ]
+        for result in reproduction.field_runs:
+            lines.append(
+                f"| {result.run.law.value} | "
+                + " | ".join(_fmt_distance(recovery_distance(result, seg)) for _, seg in after)
+                + " |"
+            )
     if reproduction.sweep_runs:
         lines += [
             "",

@@ -220,3 +220,17 @@ def settling_distance(result: RunResult, band: float = 0.05) -> float | None:
         return 0.0
     last = int(outside[-1]) + 1
     return float(s[last] - s[0])
+
+
+def recovery_distance(result: RunResult, segment: str, band: float = 0.05) -> float | None:
+    """Distance from the start of ``segment`` until |y_T| stays within ``band`` within it."""
+    rows = [row for row in result.rows if row.segment == segment]
+    if not rows:
+        return None
+    errors = np.asarray([math.nan if r.tool_err is None else r.tool_err for r in rows])
+    if not np.isfinite(errors[-1]) or abs(errors[-1]) >= band:
+        return None
+    outside = np.nonzero(~(np.abs(errors) < band))[0]
+    if outside.size == 0:
+        return 0.0
+    return float(rows[min(int(outside[-1]) + 1, len(rows) - 1)].s - rows[0].s)
