@@ -167,11 +167,11 @@ class FaultCode(IntEnum):
 
 
 class _Role(Enum):
-    FLAG = "1-bit flag"
-    COUNTER = "4-bit rolling counter"
-    CHECKSUM = "8-bit checksum"
-    ENUM = "enumeration"
-    PHYSICAL = "physical value"
+    FLAG = "a 1-bit flag"
+    COUNTER = "a 4-bit rolling counter"
+    CHECKSUM = "an 8-bit checksum"
+    ENUM = "an enumeration"
+    PHYSICAL = "a physical value"
 
 
 # SI value of one DBC unit, per quantity.
@@ -313,7 +313,7 @@ def _check_signal(msg: DbcMessage, spec: _SignalSpec, problems: list[str]) -> _S
     try:
         sig = msg.get_signal_by_name(spec.name)
     except KeyError:
-        problems.append(f"{where} is missing (needed as a {spec.role.value})")
+        problems.append(f"{where} is missing (needed as {spec.role.value})")
         return None
     found = len(problems)
     if sig.byte_order != "little_endian":
@@ -394,7 +394,9 @@ def _check_message(
         return None
     found = len(problems)
     if msg.is_extended_frame or msg.frame_id > CAN_SFF_MASK:
-        problems.append(f"message {name} must have an 11-bit standard ID, has 0x{msg.frame_id:X}")
+        problems.append(
+            f"message {name} must have an 11-bit standard ID, has extended ID 0x{msg.frame_id:X}"
+        )
     if msg.is_fd:
         problems.append(f"message {name} is CAN FD; the bus is classic CAN")
     if msg.length != 8:
