@@ -137,27 +137,36 @@ class LawCode(IntEnum):
 
 
 class FaultCode(IntEnum):
-    """CTRL_STATUS.FAULT_CODE (VAL_ table in the DBC; must match). 0 = no fault."""
+    """CTRL_STATUS.FAULT_CODE (VAL_ table in the DBC; must match). 0 = no fault.
+
+    Names are those of :class:`implementd.supervisor.Fault` (map with ``FaultCode[f.name]``);
+    255 is for anything else.
+    """
 
     NONE = 0
-    STEER_ANGLE_STALE = 1
-    STEER_ANGLE_INVALID = 2
-    SPEED_STALE = 3
-    SPEED_INVALID = 4
-    ECU_STATUS_STALE = 5
-    ECU_FAULT = 6
-    OPERATOR_OVERRIDE = 7
-    AUTOSTEER_UNAVAILABLE = 8
-    GNSS_STALE = 9
-    GNSS_NO_RTK = 10
-    HEADING_STALE = 11
-    OFF_PATH = 12
-    PATH_END = 13
-    H5_VIOLATED = 14
-    LAW_SINGULARITY = 15
-    CAN_BUS_OFF = 16
-    CAN_ERROR_PASSIVE = 17
-    CAN_SEND_FAILED = 18
+    CLOCK = 1
+    GNSS_STALE = 2
+    FIX_QUALITY = 3
+    FIX_UNSETTLED = 4
+    HEADING_STALE = 5
+    ENCODER_STALE = 6
+    ENCODER_INVALID = 7
+    SPEED_STALE = 8
+    ECU_STALE = 9
+    ECU_OVERRIDE = 10
+    ECU_FAULT = 11
+    AUTOSTEER_UNAVAILABLE = 12
+    CAN_STATE_UNKNOWN = 13
+    CAN_ERROR_PASSIVE = 14
+    CAN_BUS_OFF = 15
+    CAN_SEND_FAILED = 16
+    NO_PATH = 17
+    PATH_BEFORE_START = 18
+    PATH_AFTER_END = 19
+    OFF_PATH = 20
+    TOOL_DEVIATION = 21
+    H5_VIOLATED = 22
+    LAW_CANNOT_COMMAND = 23
     INTERNAL = 255
 
 
@@ -317,7 +326,7 @@ def _check_signal(msg: DbcMessage, spec: _SignalSpec, problems: list[str]) -> _S
         return None
     found = len(problems)
     if sig.byte_order != "little_endian":
-        problems.append(f"{where} is {sig.byte_order}; the protocol is little-endian (Intel)")
+        problems.append(f"{where} is {sig.byte_order}, but the protocol is little-endian (Intel)")
     if sig.length != spec.length:
         problems.append(f"{where} is {sig.length} bits long, expected {spec.length}")
     if bool(sig.is_signed) != spec.signed:
@@ -334,7 +343,7 @@ def _check_signal(msg: DbcMessage, spec: _SignalSpec, problems: list[str]) -> _S
         units = _UNITS[spec.quantity]
         unit = sig.unit or ""
         if unit not in units:
-            problems.append(f"{where} has unit {unit!r}; expected one of {sorted(units)}")
+            problems.append(f"{where} has unit {unit!r}, expected one of {sorted(units)}")
         else:
             si = units[unit]
         if not scale > 0.0:
@@ -398,7 +407,7 @@ def _check_message(
             f"message {name} must have an 11-bit standard ID, has extended ID 0x{msg.frame_id:X}"
         )
     if msg.is_fd:
-        problems.append(f"message {name} is CAN FD; the bus is classic CAN")
+        problems.append(f"message {name} is CAN FD, but the bus is classic CAN")
     if msg.length != 8:
         problems.append(f"message {name} is {msg.length} bytes long, expected 8")
     if msg.is_multiplexed() or msg.is_container:
@@ -794,8 +803,10 @@ def _reading(kind: MessageKind, codec: _MessageCodec, raw: Mapping[str, int], t:
 
 
 class BusState(StrEnum):
+    """Controller error state; values equal :class:`implementd.supervisor.CanState`'s."""
+
     ERROR_ACTIVE = "error-active"
-    ERROR_WARNING = "warning"
+    ERROR_WARNING = "error-warning"
     ERROR_PASSIVE = "error-passive"
     BUS_OFF = "bus-off"
 

@@ -171,25 +171,35 @@ def test_protocol_exposes_dbc_ids_cycle_times_and_directions(
     assert proto.bitrate == 500_000
 
 
+def test_wire_enums_match_the_daemon_modules() -> None:
+    """The DBC value tables mirror the supervisor's and laws' enums, so mapping is by name."""
+    supervisor = pytest.importorskip("implementd.supervisor")
+    laws = pytest.importorskip("implementd.laws")
+    assert {f.name for f in supervisor.Fault} <= {c.name for c in FaultCode}
+    assert [m.name for m in supervisor.Mode] == [m.name for m in ControllerMode]
+    assert {s.value for s in supervisor.CanState} == {s.value for s in BusState}
+    assert {n.name for n in laws.LawName} == {c.name for c in LawCode}
+
+
 # -- loading failures -------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
-    ("fixture", "needles"),
+    ("fixture", "needles", "n_problems"),
     [
-        ("missing_signal.dbc", ["STEER_CMD.STEER_ENABLE", "missing"]),
-        ("missing_message.dbc", ["STEER_ANGLE_SENSOR", "missing"]),
-        ("coarse_angle.dbc", ["WHEEL_ANGLE", "coarser"]),
-        ("big_endian.dbc", ["VEHICLE_SPEED.SPEED", "little-endian"]),
-        ("enum_mismatch.dbc", ["CTRL_MODE", "FAILSAFE", "ControllerMode"]),
-        ("extended_id.dbc", ["STEER_CMD", "11-bit"]),
-        ("two_problems.dbc", ["STEER_CMD.COUNTER", "3 bits", "IMPL_TS", "14-bit"]),
-        ("overlapping.dbc", ["cantools refuses", "overlapping", "SPEED_VALID"]),
-        ("not_a_dbc.dbc", ["cantools refuses"]),
+        ("missing_signal.dbc", ["STEER_CMD.STEER_ENABLE", "missing"], 1),
+        ("missing_message.dbc", ["STEER_ANGLE_SENSOR", "missing"], 1),
+        ("coarse_angle.dbc", ["WHEEL_ANGLE", "coarser"], 1),
+        ("big_endian.dbc", ["VEHICLE_SPEED.SPEED", "little-endian"], 1),
+        ("enum_mismatch.dbc", ["CTRL_MODE", "FAILSAFE", "ControllerMode"], 1),
+        ("extended_id.dbc", ["STEER_CMD", "11-bit"], 1),
+        ("two_problems.dbc", ["STEER_CMD.COUNTER", "3 bits", "IMPL_TS", "14-bit"], 2),
+        ("overlapping.dbc", ["cantools refuses", "overlapping", "SPEED_VALID"], None),
+        ("not_a_dbc.dbc", ["cantools refuses"], None),
     ],
 )
 def test_broken_fixture_is_refused_naming_file_and_problem(
-    fixture: str, needles: list[str]
+    fixture: str, needles: list[str], n_problems: int | None
 ) -> None:
     path = FIXTURES / fixture
     with pytest.raises(DbcError) as info:
@@ -198,6 +208,10 @@ def test_broken_fixture_is_refused_naming_file_and_problem(
     assert str(path) in text
     for needle in needles:
         assert needle in text
+    if n_problems is not None:  # the fixture breaks exactly this, nothing else
+        assert len(text.split("unusable DBC: ", 1)[1].split("; ")) == n_problems
+    else:
+        assert isinstance(info.value.__cause__, cantools.database.UnsupportedDatabaseFormatError)
 
 
 def test_missing_file_and_directory_are_dbc_errors(tmp_path: Path) -> None:
