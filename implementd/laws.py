@@ -72,8 +72,8 @@ and ``cannot_command`` says why (checked in this order):
   need H5.
 - ALPHA_SINGULAR: alpha < min_alpha. alpha = 0 is O at the centre of the osculating circle
   (eq. DotTheata); alpha < 0 puts O beyond that centre, where the Frenet projection is no
-  longer the nearest point and every law would steer the wrong way, so it is refused too
-  (this is the spec's |alpha| < min_alpha plus the physically impossible negative side).
+  longer the nearest point and the curvature feed-forward c cos(th) / alpha flips sign, so it
+  is refused too (a superset of |alpha| < min_alpha; a consistent projection has alpha > 0).
 - TURN_RADIUS_SINGULAR (backstepping): |1 - gamma Ty| < min_turn_factor, T as far sideways as
   the relative turning radius v / omega_bar: no orientation satisfies Cond01.
 - NON_FINITE_RESULT: huge-but-finite inputs overflowed an intermediate (alpha, gamma, y_T,
@@ -95,9 +95,10 @@ Ts = 0, this is y_T'' + k_theta y_T' + k_theta k_y y_T = 0, so the matching gain
 Kd = k_theta, Kp = k_theta k_y (:meth:`ClassicalGains.matching`) give both families the same
 poles and the same theoretical convergence distance. With the term kept the stiffness is the
 same but the damping scales by (1 + k_y Ts): for the paper's Ts = -2.5 m, k_y = 0.21 it drops
-from zeta = 0.866 to 0.411 (5 % settling 20.6 m instead of 10.4 m), and the cascade is
-linearly unstable for Ts <= -1/k_y (-4.76 m with the paper's gains). For the classical family T
-is not a state: on a straight y_T = e + Ts e' (same poles, an extra zero).
+from zeta = 0.866 to 0.411 (5 % settling 20.6 m instead of 10.4 m for the same initial
+condition), and the cascade loses stability at Ts = -1/k_y (-4.76 m with the paper's gains;
+the closed-loop tests check Ts = -4 m converges and -5.5 m diverges). For the classical
+family T is not a state: on a straight y_T = e + Ts e' (same poles, an extra zero).
 
 The paper's gains k_y = 0.21, k_theta = 0.63 give Kp = 0.1323 /m^2, Kd = 0.63 /m, i.e.
 omega_n = 0.364 /m and zeta = sqrt(k_theta / (4 k_y)) = 0.866 (k_theta = 3 k_y). From

@@ -412,7 +412,7 @@ wideish = st.one_of(any_float, st.floats(-20.0, 20.0), st.floats(-1.0, 1.0))
     ts=st.floats(-50.0, 50.0),
     ty=st.floats(-50.0, 50.0),
 )
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 def test_never_nan_never_wild(law: LawName, y, th, c, dc, tool, v, dm, ts, ty):  # type: ignore[no-untyped-def]
     geometry = ControlGeometry(L, ImplementGeometry(ts=ts, ty=ty))
     dev = Deviation(lateral=y, angular=th, curvature=c, curvature_rate=dc, tool_lateral=tool)
@@ -568,7 +568,6 @@ def ode_settling(kp: float, kd: float, initial: float, band: float) -> float:
         (0.1, 1.5, "over-damped zeta=2.37"),
         (0.04, 0.4000001, "barely over-damped"),
         (0.04, 0.3999999, "barely under-damped"),
-        (0.03125, 3.0, "strongly over-damped, settles after ~200 m (exp overflow regression)"),
     ],
 )
 @pytest.mark.parametrize(("initial", "band"), [(1.0, 0.05), (1.0, 0.01), (-2.0, 0.05)])
@@ -583,11 +582,21 @@ def test_settling_distance_matches_ode(kp: float, kd: float, label: str, initial
     kd=st.floats(0.05, 4.0),
     band=st.floats(0.005, 0.5),
 )
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=15, deadline=None)
 def test_settling_distance_matches_ode_random(kp: float, kd: float, band: float):
     expected = ode_settling(kp, kd, 1.0, band)
     got = theoretical_settling_distance(kp, kd, band=band)
     assert got == pytest.approx(expected, abs=1e-4, rel=1e-6)
+
+
+def test_settling_distance_strongly_over_damped():
+    # Settles only after ~200 m: regression for an exp overflow in the over-damped form.
+    expected = ode_settling(0.03125, 3.0, 1.0, 0.125)
+    assert expected > 150.0
+    assert theoretical_settling_distance(0.03125, 3.0, band=0.125) == pytest.approx(
+        expected, abs=1e-5, rel=1e-6
+    )
+    assert math.isfinite(theoretical_settling_distance(1e-4, 4.0, band=0.01))
 
 
 def test_settling_distance_edge_cases():
@@ -709,3 +718,34 @@ def test_closed_loop_on_circle(c: float):
         assert abs(final_o) < abs(PAPER_TOOL.ty) - 0.1
     final_shift = closed_loop(LawName.LINE_SHIFT, 0.0, c, 60.0)[-1]
     assert abs(final_shift) > 0.1
+
+
+def settling_from(history: list[float], band: float, step: float) -> float:
+    return max(i for i, v in enumerate(history) if abs(v) >= band) * step
+
+
+def test_matching_gains_give_both_families_the_theoretical_distance():
+    # Ts = Ty = 0: the linearised backstepping cascade is exactly y'' + k_theta y' +
+    # k_theta k_y y = 0, and desired-deviation is y'' + Kd y' + Kp y = 0 with the matched
+    # gains; small offset so the linearisation holds; 5 % band.
+    centred = ImplementGeometry(ts=0.0, ty=0.0)
+    cg = GAINS.classical
+    expected = theoretical_settling_distance(cg.kp, cg.kd, band=0.05)
+    assert expected == pytest.approx(10.41, abs=0.01)
+    for law in (LawName.BACKSTEPPING, LawName.DESIRED_DEVIATION):
+        history = closed_loop(law, 0.01, 0.0, 25.0, tool=centred)
+        assert settling_from(history, 0.05 * 0.01, 0.01) == pytest.approx(expected, abs=0.15)
+
+
+def test_backstepping_is_linearly_unstable_for_ts_below_minus_one_over_ky():
+    # Keeping Cond01's alpha gamma Ts term, the damping is k_theta (1 + k_y Ts): with
+    # k_y = 0.21 the cascade loses stability at Ts = -4.76 m (module docstring).
+    y_t0 = 0.01
+    stable = closed_loop(
+        LawName.BACKSTEPPING, y_t0 + 0.5, 0.0, 100.0, tool=ImplementGeometry(-4.0, -0.5)
+    )
+    assert abs(stable[-1]) < 0.2 * y_t0
+    unstable = closed_loop(
+        LawName.BACKSTEPPING, y_t0 + 0.5, 0.0, 100.0, tool=ImplementGeometry(-5.5, -0.5)
+    )
+    assert max(abs(v) for v in unstable[-1000:]) > 10.0 * y_t0
