@@ -29,7 +29,7 @@ rejected:
 2. error frame (handed to :class:`BusHealth`), remote frame, CAN FD frame;
 3. DLC that disagrees with the data length (a malformed frame, e.g. python-can issue 1299);
 4. extended ID, unknown ID, or an ID this node itself transmits (loopback or a second sender);
-5. wrong length for the message, bad checksum;
+5. wrong length for the message, bad checksum (or, defensively, a payload cantools cannot decode);
 6. rolling counter. Let p be the counter of the last frame that passed this step and
    d = (c - p) mod 16. d = 0 is *repeated* (rejected: a frozen sender keeps repeating its last
    frame); 1 is in sequence; 2..max_jump is a *gap* (accepted, d - 1 frames counted as lost);
@@ -998,7 +998,12 @@ class Verdict:
 
 @dataclass(frozen=True, slots=True)
 class SourceStatus:
-    """Per-message receive state. "Fresh" = passed the integrity and counter checks."""
+    """Per-message receive state. "Fresh" = passed the integrity and counter checks.
+
+    For the supervisor: ``last_fresh_at`` says the sender is alive (it goes stale when frames
+    stop, fail their checksum or repeat their counter); ``latest_value_ok`` is False while the
+    sender flags its value invalid (or sends it out of range), which is not staleness.
+    """
 
     kind: MessageKind
     accepted: int
@@ -1013,7 +1018,13 @@ class SourceStatus:
 
     @property
     def reports_invalid(self) -> bool:
+        """The latest fresh frame had its validity flag cleared."""
         return self.last_outcome is RejectReason.INVALID_FLAG
+
+    @property
+    def latest_value_ok(self) -> bool:
+        """The latest fresh frame was accepted as a reading."""
+        return self.last_fresh_at is not None and self.last_outcome is None
 
     def freshness(self, now: float, timeout: float) -> Freshness:
         if self.last_fresh_at is None:

@@ -650,6 +650,7 @@ def test_invalid_flag_is_distinct_from_stale(proto: CanProtocol) -> None:
     assert (verdict.reading, verdict.reason) == (None, RejectReason.INVALID_FLAG)
     status = receiver.source_status(kind)
     assert status.reports_invalid
+    assert not status.latest_value_ok
     assert status.last_invalid_at == 0.01
     assert status.last_accepted_at == 0.0
     assert status.freshness(0.05, 0.1) is Freshness.REPORTS_INVALID
@@ -658,6 +659,7 @@ def test_invalid_flag_is_distinct_from_stale(proto: CanProtocol) -> None:
     assert receiver.classify(steer(proto, 1), 0.02).reason is RejectReason.REPEATED_COUNTER
     assert receiver.accept(steer(proto, 2), 0.03) is not None
     assert receiver.source_status(kind).freshness(0.05, 0.1) is Freshness.OK
+    assert receiver.source_status(kind).latest_value_ok
     speed = proto.encode_speed(3.0, False, 0)
     assert receiver.classify(speed, 0.0).reason is RejectReason.INVALID_FLAG
 
