@@ -59,7 +59,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         ]
         runs = list(dict.fromkeys(runs))
     print(f"scenario {scenario.name}: {scenario.description}")
-    print(f"{'law':<18} {'Ts':>6} {'Ty':>6} {'median':>8} {'p95':>8} {'max':>8}  {'end':<10} hold-ticks")
+    print(
+        f"{'law':<18} {'Ts':>6} {'Ty':>6} {'median':>8} {'p95':>8} {'max':>8}  "
+        f"{'end':<10} hold-ticks"
+    )
     for run in runs:
         result = simulate(scenario, run)
         stats = error_stats(tool_errors(result))
@@ -71,7 +74,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         if args.out is not None:
             out = Path(args.out)
             if len(runs) > 1:
-                out = out.with_name(f"{out.stem}-{run.law.value}-ts{run.implement.ts:+.2f}{out.suffix or '.csv'}")
+                out = out.with_name(
+                    f"{out.stem}-{run.law.value}-ts{run.implement.ts:+.2f}{out.suffix or '.csv'}"
+                )
             write_telemetry(out, result.rows, result.meta)
             print(f"  telemetry: {out}")
     print("|y_T| in metres (exact projection of the implement point onto the path)")
@@ -92,7 +97,9 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     from implementd.telemetry import write_telemetry
 
     out = Path(args.out)
-    reproduction = reproduce(Path(args.scenarios), progress=lambda text: print(f"  running {text}", file=sys.stderr))
+    reproduction = reproduce(
+        Path(args.scenarios), progress=lambda text: print(f"  running {text}", file=sys.stderr)
+    )
     groups = {
         "field": reproduction.field_runs,
         "convergence": reproduction.convergence_runs,
@@ -112,7 +119,9 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="implementd", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = argparse.ArgumentParser(
+        prog="implementd", description=__doc__.splitlines()[0] if __doc__ else None
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser("sim", help="run a scenario in the offline simulator")
@@ -130,9 +139,13 @@ def build_parser() -> argparse.ArgumentParser:
     report.set_defaults(handler=_cmd_report)
 
     paper = sub.add_parser("paper", help="reproduce the paper's experiments in the simulator")
-    paper.add_argument("--scenarios", default=str(default_scenario_dir()), help="scenario directory")
+    paper.add_argument(
+        "--scenarios", default=str(default_scenario_dir()), help="scenario directory"
+    )
     paper.add_argument("--out", default="out/paper", help="directory for telemetry and figures")
-    paper.add_argument("--strict", action="store_true", help="exit 1 when a claim of the paper is not reproduced")
+    paper.add_argument(
+        "--strict", action="store_true", help="exit 1 when a claim of the paper is not reproduced"
+    )
     paper.set_defaults(handler=_cmd_paper)
     return parser
 

@@ -91,7 +91,9 @@ class Controller:
         self._settings = settings
         self._capture_distance = capture_distance
         self._tracker = PathTracker(path, capture_distance=capture_distance)
-        self._tool_tracker = PathTracker(path, capture_distance=capture_distance + settings.implement.reach)
+        self._tool_tracker = PathTracker(
+            path, capture_distance=capture_distance + settings.implement.reach
+        )
 
     @property
     def path(self) -> Path:

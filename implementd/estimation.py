@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from implementd.angles import wrap_angle
 from implementd.errors import ConfigError
@@ -77,7 +77,7 @@ def rear_axle_from_antenna(antenna_x: float, antenna_y: float, yaw: float, arm: 
 
 
 def antenna_from_rear_axle(pose: Pose2D, arm: LeverArm) -> tuple[float, float]:
-    """The antenna's ENU position for a pose of O (the inverse of :func:`rear_axle_from_antenna`)."""
+    """The antenna's ENU position for a pose of O (inverse of :func:`rear_axle_from_antenna`)."""
     cos_p = math.cos(pose.yaw)
     sin_p = math.sin(pose.yaw)
     return (
@@ -86,7 +86,9 @@ def antenna_from_rear_axle(pose: Pose2D, arm: LeverArm) -> tuple[float, float]:
     )
 
 
-def propagate(pose: Pose2D, speed: float, steering_angle: float, wheelbase: float, dt: float) -> Pose2D:
+def propagate(
+    pose: Pose2D, speed: float, steering_angle: float, wheelbase: float, dt: float
+) -> Pose2D:
     """Integrate the kinematic bicycle exactly over ``dt`` for constant speed and steering."""
     distance = speed * dt
     turn = distance * math.tan(steering_angle) / wheelbase
@@ -111,7 +113,7 @@ class EstimatorConfig:
     """Parameters of :class:`PoseEstimator`; validated on construction."""
 
     wheelbase: float
-    lever_arm: LeverArm = LeverArm()
+    lever_arm: LeverArm = field(default_factory=LeverArm)
     receiver_latency: float = 0.0
     pairing_window: float = 0.05
     max_prediction: float = 0.5

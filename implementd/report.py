@@ -19,10 +19,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 
-from implementd.telemetry import Telemetry, read_telemetry  # noqa: E402
+from implementd.telemetry import Telemetry, read_telemetry
 
 
 def _segment_spans(telemetry: Telemetry) -> list[tuple[str, float, float]]:
@@ -39,11 +41,18 @@ def _segment_spans(telemetry: Telemetry) -> list[tuple[str, float, float]]:
     return spans
 
 
-def _shade_segments(axes: plt.Axes, spans: list[tuple[str, float, float]]) -> None:
+def _shade_segments(axes: Axes, spans: list[tuple[str, float, float]]) -> None:
     for index, (name, start, end) in enumerate(spans):
         if index % 2 == 1:
             axes.axvspan(start, end, color="0.9", zorder=0)
-        axes.text((start + end) / 2.0, 1.0, name, transform=axes.get_xaxis_transform(), ha="center", va="bottom")
+        axes.text(
+            (start + end) / 2.0,
+            1.0,
+            name,
+            transform=axes.get_xaxis_transform(),
+            ha="center",
+            va="bottom",
+        )
 
 
 def write_report(files: Sequence[str | Path], out_dir: str | Path) -> list[Path]:
@@ -67,7 +76,9 @@ def write_report(files: Sequence[str | Path], out_dir: str | Path) -> list[Path]
 
     fig, axes = plt.subplots(figsize=(max(5.0, 1.4 * len(runs)), 4.5))
     data = [np.abs(_finite(run.columns["tool_err"])) for run in runs]
-    axes.boxplot(data, tick_labels=[run.name.replace(" ", "\n", 1) for run in runs], showfliers=False)
+    axes.boxplot(
+        data, tick_labels=[run.name.replace(" ", "\n", 1) for run in runs], showfliers=False
+    )
     axes.set_ylabel("|y_T| (m)")
     axes.grid(True, axis="y", alpha=0.3)
     fig.tight_layout()
@@ -95,10 +106,11 @@ def write_report(files: Sequence[str | Path], out_dir: str | Path) -> list[Path]
 
 
 def _finite(values: np.ndarray) -> np.ndarray:
-    return values[np.isfinite(values)]
+    finite: np.ndarray = values[np.isfinite(values)]
+    return finite
 
 
-def _save(fig: plt.Figure, file: Path) -> Path:
+def _save(fig: Figure, file: Path) -> Path:
     fig.savefig(file, dpi=120)
     plt.close(fig)
     return file

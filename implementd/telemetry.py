@@ -90,12 +90,16 @@ def write_rows(handle: IO[str], rows: Iterable[TelemetryRow], *, header: bool = 
         writer.writerow(row.as_csv())
 
 
-def write_telemetry(file: str | Path, rows: Iterable[TelemetryRow], meta: Mapping[str, Any]) -> None:
+def write_telemetry(
+    file: str | Path, rows: Iterable[TelemetryRow], meta: Mapping[str, Any]
+) -> None:
     target = Path(file)
     target.parent.mkdir(parents=True, exist_ok=True)
     with target.open("w", encoding="utf-8", newline="") as handle:
         write_rows(handle, rows)
-    meta_path(target).write_text(json.dumps(dict(meta), indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    meta_path(target).write_text(
+        json.dumps(dict(meta), indent=2, sort_keys=True) + "\n", encoding="utf-8"
+    )
 
 
 def meta_path(file: Path) -> Path:
@@ -127,7 +131,9 @@ def read_telemetry(file: str | Path) -> Telemetry:
         reader = csv.reader(handle)
         header = next(reader, None)
         if header is None or tuple(header[: len(TELEMETRY_HEADER)]) != TELEMETRY_HEADER:
-            raise TelemetryError(f"{source}: header is not the telemetry header {','.join(TELEMETRY_HEADER)}")
+            raise TelemetryError(
+                f"{source}: header is not the telemetry header {','.join(TELEMETRY_HEADER)}"
+            )
         numeric = [name for name in TELEMETRY_HEADER if name != "segment"]
         data: dict[str, list[float]] = {name: [] for name in numeric}
         extra_names = header[len(TELEMETRY_HEADER) :]
@@ -135,7 +141,9 @@ def read_telemetry(file: str | Path) -> Telemetry:
         segments: list[str] = []
         for line_number, row in enumerate(reader, start=2):
             if len(row) != len(header):
-                raise TelemetryError(f"{source}:{line_number}: expected {len(header)} fields, got {len(row)}")
+                raise TelemetryError(
+                    f"{source}:{line_number}: expected {len(header)} fields, got {len(row)}"
+                )
             record = dict(zip(header, row, strict=True))
             try:
                 for name in numeric:

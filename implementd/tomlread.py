@@ -107,7 +107,9 @@ class Table:
         too_low = number <= low if low_open else number < low
         if too_low or number > high:
             bracket = "(" if low_open else "["
-            raise self.fail(name, f"must be in {bracket}{low:g}, {high:g}]{_unit(unit)}, got {number:g}")
+            raise self.fail(
+                name, f"must be in {bracket}{low:g}, {high:g}]{_unit(unit)}, got {number:g}"
+            )
         return number
 
     def integer(self, name: str, default: int | None = None, *, low: int, high: int) -> int:
@@ -123,7 +125,9 @@ class Table:
             raise self.fail(name, f"must be in [{low}, {high}], got {value}")
         return value
 
-    def string(self, name: str, default: str | None = None, *, choices: tuple[str, ...] = ()) -> str:
+    def string(
+        self, name: str, default: str | None = None, *, choices: tuple[str, ...] = ()
+    ) -> str:
         if name not in self._data:
             if default is None:
                 raise self.fail(name, "missing")
@@ -175,7 +179,10 @@ class Table:
         """Reject keys that nothing read: a typo must not be silently ignored."""
         unknown = sorted(set(self._data) - self._seen)
         if unknown:
-            raise self.fail(unknown[0], "unknown key" + (f" (also: {', '.join(unknown[1:])})" if unknown[1:] else ""))
+            raise self.fail(
+                unknown[0],
+                "unknown key" + (f" (also: {', '.join(unknown[1:])})" if unknown[1:] else ""),
+            )
 
 
 def _unit(unit: str) -> str:

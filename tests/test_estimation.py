@@ -94,7 +94,9 @@ def test_prediction_compensates_age_and_latency() -> None:
 
 
 def test_speed_from_fixes_uses_a_baseline() -> None:
-    estimator = PoseEstimator(EstimatorConfig(wheelbase=1.2, speed_from_can=False, speed_baseline=0.5))
+    estimator = PoseEstimator(
+        EstimatorConfig(wheelbase=1.2, speed_from_can=False, speed_baseline=0.5)
+    )
     for k in range(11):
         t = 0.1 * k
         estimator.on_position(0.8 * t, 0.0, 4, received_at=t)

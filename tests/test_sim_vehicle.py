@@ -14,14 +14,22 @@ from implementd.sim.vehicle import SensorModel, SimulatedVehicle, VehicleModel, 
 
 
 def make(model: VehicleModel, seed: int = 1, noise: bool = False) -> SimulatedVehicle:
-    sensors = SensorModel(seed=seed) if noise else SensorModel(
-        position_noise=0.0, heading_noise=0.0, encoder_noise=0.0, speed_noise=0.0, seed=seed
+    sensors = (
+        SensorModel(seed=seed)
+        if noise
+        else SensorModel(
+            position_noise=0.0, heading_noise=0.0, encoder_noise=0.0, speed_noise=0.0, seed=seed
+        )
     )
-    return SimulatedVehicle(model=model, sensors=sensors, state=VehicleState(pose=Pose2D(0.0, 0.0, 0.0)))
+    return SimulatedVehicle(
+        model=model, sensors=sensors, state=VehicleState(pose=Pose2D(0.0, 0.0, 0.0))
+    )
 
 
 def test_dead_time_delays_the_request() -> None:
-    vehicle = make(VehicleModel(steering_dead_time=0.1, steering_time_constant=0.0, max_steering_rate=100.0))
+    vehicle = make(
+        VehicleModel(steering_dead_time=0.1, steering_time_constant=0.0, max_steering_rate=100.0)
+    )
     vehicle.command(0.2, at=0.0)
     vehicle.step(0.095, speed=0.0)
     assert vehicle.state.steering_angle == pytest.approx(0.0)
@@ -45,7 +53,9 @@ def test_rate_limit_and_saturation() -> None:
 
 
 def test_first_order_lag_reaches_63_percent_after_tau() -> None:
-    vehicle = make(VehicleModel(steering_time_constant=0.5, steering_dead_time=0.0, max_steering_rate=100.0))
+    vehicle = make(
+        VehicleModel(steering_time_constant=0.5, steering_dead_time=0.0, max_steering_rate=100.0)
+    )
     vehicle.physics_step = 0.0005
     vehicle.command(0.1, at=0.0)
     vehicle.step(0.5, speed=0.0)
@@ -53,7 +63,9 @@ def test_first_order_lag_reaches_63_percent_after_tau() -> None:
 
 
 def test_constant_steering_drives_a_circle() -> None:
-    model = VehicleModel(wheelbase=1.5, steering_dead_time=0.0, steering_time_constant=0.0, max_steering_rate=100.0)
+    model = VehicleModel(
+        wheelbase=1.5, steering_dead_time=0.0, steering_time_constant=0.0, max_steering_rate=100.0
+    )
     vehicle = make(model)
     delta = 0.25
     vehicle.state.steering_angle = delta

@@ -92,11 +92,16 @@ class Reproduction:
     checks: tuple[Check, ...]
 
 
-def run_scenario(scenario: Scenario, progress: Callable[[str], None] | None = None) -> tuple[RunResult, ...]:
+def run_scenario(
+    scenario: Scenario, progress: Callable[[str], None] | None = None
+) -> tuple[RunResult, ...]:
     results = []
     for run in scenario.runs:
         if progress is not None:
-            progress(f"{scenario.name}: {run.law.value} Ts={run.implement.ts:+.2f} Ty={run.implement.ty:+.2f}")
+            progress(
+                f"{scenario.name}: {run.law.value} "
+                f"Ts={run.implement.ts:+.2f} Ty={run.implement.ty:+.2f}"
+            )
         results.append(simulate(scenario, run))
     return tuple(results)
 
@@ -153,7 +158,9 @@ def _checks(
         if result is not None:
             median = error_stats(tool_errors(result)).median
             checks.append(
-                Check(f"{law.value}: median |y_T| below 3 cm", median < 0.03, f"median {median:.3f} m")
+                Check(
+                    f"{law.value}: median |y_T| below 3 cm", median < 0.03, f"median {median:.3f} m"
+                )
             )
     if sweep_runs:
         by_ts = sorted(
@@ -162,7 +169,9 @@ def _checks(
         )
         p95 = {ts: stats.p95 for ts, stats in by_ts}
         growing = all(
-            p95[ts] > p95[ts_in] for ts, ts_in in ((-2.0, -1.0), (-1.0, -0.0), (2.0, 1.0), (1.0, 0.0)) if ts in p95 and ts_in in p95
+            p95[ts] > p95[ts_in]
+            for ts, ts_in in ((-2.0, -1.0), (-1.0, -0.0), (2.0, 1.0), (1.0, 0.0))
+            if ts in p95 and ts_in in p95
         )
         order = ", ".join(f"Ts {ts:+.1f}: {stats.p95:.3f}" for ts, stats in by_ts)
         checks.append(Check("the error (p95 |y_T|) grows with |Ts| on each side", growing, order))
@@ -217,7 +226,8 @@ def format_tables(reproduction: Reproduction) -> str:
         )
     lines += [
         "",
-        "Distance driven until |y_T| stays within 5 cm, from a 1 m initial implement offset on a straight:",
+        "Distance driven until |y_T| stays within 5 cm, "
+        "from a 1 m initial implement offset on a straight:",
         "",
         "| law | simulated | linearised as the paper (Ts neglected) | linearised with Ts |",
         "|---|---|---|---|",
@@ -225,14 +235,25 @@ def format_tables(reproduction: Reproduction) -> str:
     gains = reproduction.field.gains
     for result in reproduction.convergence_runs:
         law = result.run.law
-        paper = "never (y_T -> Ty)" if law is LawName.CLASSICAL else f"{reproduction.theoretical_distance:.1f} m"
+        paper = (
+            "never (y_T -> Ty)"
+            if law is LawName.CLASSICAL
+            else f"{reproduction.theoretical_distance:.1f} m"
+        )
         with_ts = _fmt_distance(linear_tool_settling(law, gains, result.run.implement.ts))
-        lines.append(f"| {law.value} | {_fmt_distance(settling_distance(result))} | {paper} | {with_ts} |")
-    after = [(seg_index, seg) for seg_index, seg in enumerate(names) if seg_index > 0 and names[seg_index - 1].startswith("C")]
+        lines.append(
+            f"| {law.value} | {_fmt_distance(settling_distance(result))} | {paper} | {with_ts} |"
+        )
+    after = [
+        (seg_index, seg)
+        for seg_index, seg in enumerate(names)
+        if seg_index > 0 and names[seg_index - 1].startswith("C")
+    ]
     if after:
         lines += [
             "",
-            "Recovery after each curve: distance into the next straight until |y_T| stays within 5 cm:",
+            "Recovery after each curve: "
+            "distance into the next straight until |y_T| stays within 5 cm:",
             "",
             "| law | " + " | ".join(f"{names[i - 1]} -> {seg}" for i, seg in after) + " |",
             "|---|" + "---|" * len(after),
@@ -252,7 +273,9 @@ def format_tables(reproduction: Reproduction) -> str:
             "|---|---|",
         ]
         for result in sorted(reproduction.sweep_runs, key=lambda r: r.run.implement.ts):
-            lines.append(f"| {result.run.implement.ts:+.1f} | {_fmt(error_stats(tool_errors(result)))} |")
+            lines.append(
+                f"| {result.run.implement.ts:+.1f} | {_fmt(error_stats(tool_errors(result)))} |"
+            )
     lines += ["", "The paper's claims, checked:", ""]
     for check in reproduction.checks:
         lines.append(f"- [{'PASS' if check.passed else 'FAIL'}] {check.claim}: {check.evidence}")

@@ -75,7 +75,9 @@ def simulate(scenario: Scenario, run: Run) -> RunResult:
     state = start_state(scenario, run)
     vehicle = SimulatedVehicle(model=vehicle_model, sensors=sensors, state=state)
     estimator = PoseEstimator(
-        EstimatorConfig(wheelbase=vehicle_model.wheelbase, lever_arm=sensors.antenna, speed_from_can=True)
+        EstimatorConfig(
+            wheelbase=vehicle_model.wheelbase, lever_arm=sensors.antenna, speed_from_can=True
+        )
     )
     settings = ControlSettings(
         law=run.law,
@@ -126,7 +128,11 @@ def simulate(scenario: Scenario, run: Run) -> RunResult:
         if match_o is None:
             stop_reason = "vehicle left the path's capture distance"
             break
-        tool_err = match_t.lateral if match_t is not None and match_t.status is MatchStatus.ON_PATH else None
+        tool_err = (
+            match_t.lateral
+            if match_t is not None and match_t.status is MatchStatus.ON_PATH
+            else None
+        )
         rows.append(
             TelemetryRow(
                 t=t,
@@ -197,7 +203,9 @@ def error_stats(values: np.ndarray) -> ErrorStats:
 
 
 def tool_errors(result: RunResult) -> np.ndarray:
-    return np.asarray([math.nan if r.tool_err is None else r.tool_err for r in result.rows], dtype=float)
+    return np.asarray(
+        [math.nan if r.tool_err is None else r.tool_err for r in result.rows], dtype=float
+    )
 
 
 def stats_by_segment(result: RunResult, segment_names: tuple[str, ...]) -> dict[str, ErrorStats]:

@@ -142,13 +142,17 @@ def load_scenario(file: str | FilePath) -> Scenario:
         segments: tuple[Segment, ...] = (Segment("path", 0.0, path.length, 0.0),)
     else:
         if not segment_tables:
-            raise path_table.fail("segments", "missing: a scenario needs [[path.segments]] or path.file")
+            raise path_table.fail(
+                "segments", "missing: a scenario needs [[path.segments]] or path.file"
+            )
         specs: list[tuple[str, str, float, float]] = []
         for table in segment_tables:
             seg_name = table.string("name")
             kind = table.string("kind", choices=("straight", "arc"))
             if kind == "straight":
-                specs.append((seg_name, kind, table.number("length", low=0.1, high=1e5, unit="m"), 0.0))
+                specs.append(
+                    (seg_name, kind, table.number("length", low=0.1, high=1e5, unit="m"), 0.0)
+                )
             else:
                 radius = table.number("radius", low=0.5, high=1e5, unit="m")
                 angle = math.radians(table.number("angle_deg", low=-720.0, high=720.0, unit="deg"))
@@ -163,11 +167,15 @@ def load_scenario(file: str | FilePath) -> Scenario:
     vt = root.table("vehicle")
     vehicle = VehicleModel(
         wheelbase=vt.number("wheelbase", 1.2, low=0.2, high=20.0, unit="m"),
-        max_steering_angle=math.radians(vt.number("max_steering_deg", 30.0, low=1.0, high=80.0, unit="deg")),
+        max_steering_angle=math.radians(
+            vt.number("max_steering_deg", 30.0, low=1.0, high=80.0, unit="deg")
+        ),
         max_steering_rate=math.radians(
             vt.number("max_steering_rate_deg_s", 60.0, low=1.0, high=1000.0, unit="deg/s")
         ),
-        steering_time_constant=vt.number("steering_time_constant", 0.1, low=0.0, high=5.0, unit="s"),
+        steering_time_constant=vt.number(
+            "steering_time_constant", 0.1, low=0.0, high=5.0, unit="s"
+        ),
         steering_dead_time=vt.number("steering_dead_time", 0.04, low=0.0, high=2.0, unit="s"),
         side_slip=math.radians(vt.number("side_slip_deg", 0.0, low=-30.0, high=30.0, unit="deg")),
     )
@@ -178,8 +186,12 @@ def load_scenario(file: str | FilePath) -> Scenario:
     sensors = SensorModel(
         gnss_rate=st.number("gnss_rate", 10.0, low=0.5, high=100.0, unit="Hz"),
         position_noise=st.number("position_noise", 0.015, low=0.0, high=10.0, unit="m"),
-        heading_noise=math.radians(st.number("heading_noise_deg", 0.1, low=0.0, high=45.0, unit="deg")),
-        encoder_noise=math.radians(st.number("encoder_noise_deg", 0.05, low=0.0, high=10.0, unit="deg")),
+        heading_noise=math.radians(
+            st.number("heading_noise_deg", 0.1, low=0.0, high=45.0, unit="deg")
+        ),
+        encoder_noise=math.radians(
+            st.number("encoder_noise_deg", 0.05, low=0.0, high=10.0, unit="deg")
+        ),
         speed_noise=st.number("speed_noise", 0.005, low=0.0, high=5.0, unit="m/s"),
         antenna=LeverArm(*antenna),
         seed=st.integer("seed", 1, low=0, high=2**32 - 1),
@@ -206,7 +218,9 @@ def load_scenario(file: str | FilePath) -> Scenario:
     start = _read_start(start_table)
     start_table.finish()
 
-    default_implement = _read_implement(root.table("implement"), ImplementGeometry(-2.5, -0.5, "rear-weeder"))
+    default_implement = _read_implement(
+        root.table("implement"), ImplementGeometry(-2.5, -0.5, "rear-weeder")
+    )
     runs = _read_runs(root, default_implement)
     root.finish()
     if not runs:
@@ -231,12 +245,18 @@ def load_scenario(file: str | FilePath) -> Scenario:
 
 def _read_start(table: Table) -> StartPose:
     s = table.number("s", 0.0, low=0.0, unit="m")
-    heading = math.radians(table.number("heading_offset_deg", 0.0, low=-90.0, high=90.0, unit="deg"))
+    heading = math.radians(
+        table.number("heading_offset_deg", 0.0, low=-90.0, high=90.0, unit="deg")
+    )
     if "lateral_offset" in table and "tool_offset" in table:
         raise table.fail("lateral_offset", "give either start.lateral_offset or start.tool_offset")
     if "lateral_offset" in table:
-        return StartPose(s, None, table.number("lateral_offset", low=-50.0, high=50.0, unit="m"), heading)
-    return StartPose(s, table.number("tool_offset", 0.0, low=-50.0, high=50.0, unit="m"), None, heading)
+        return StartPose(
+            s, None, table.number("lateral_offset", low=-50.0, high=50.0, unit="m"), heading
+        )
+    return StartPose(
+        s, table.number("tool_offset", 0.0, low=-50.0, high=50.0, unit="m"), None, heading
+    )
 
 
 def _read_implement(table: Table, default: ImplementGeometry) -> ImplementGeometry:
@@ -266,9 +286,9 @@ def _read_runs(root: Table, default_implement: ImplementGeometry) -> list[Run]:
         ts_values = sweep.numbers("ts", unit="m")
         laws = sweep.strings("laws", choices=LAW_NAMES) if "laws" in sweep else ["backstepping"]
         ty = sweep.number("ty", default_implement.ty, low=-20.0, high=20.0, unit="m")
-        for law in laws:
+        for law_name in laws:
             for ts in ts_values:
-                runs.append(Run(LawName(law), ImplementGeometry(ts, ty, f"ts{ts:+.2f}")))
+                runs.append(Run(LawName(law_name), ImplementGeometry(ts, ty, f"ts{ts:+.2f}")))
     sweep.finish()
     if not runs:
         runs = [Run(LawName.BACKSTEPPING, default_implement)]

@@ -65,7 +65,7 @@ class SensorModel:
     heading_noise: float = math.radians(0.1)
     encoder_noise: float = math.radians(0.05)
     speed_noise: float = 0.005
-    antenna: LeverArm = LeverArm(0.6, 0.0, 1.5)
+    antenna: LeverArm = field(default_factory=lambda: LeverArm(0.6, 0.0, 1.5))
     seed: int = 1
 
     def __post_init__(self) -> None:
@@ -130,7 +130,9 @@ class SimulatedVehicle:
             h = min(self.physics_step, remaining)
             while self._requests and self._requests[0][0] <= state.time + 1e-12:
                 self._active_request = self._requests.popleft()[1]
-            target = max(-model.max_steering_angle, min(model.max_steering_angle, self._active_request))
+            target = max(
+                -model.max_steering_angle, min(model.max_steering_angle, self._active_request)
+            )
             if model.steering_time_constant > 0.0:
                 rate = (target - state.steering_angle) / model.steering_time_constant
             else:
@@ -155,7 +157,9 @@ class SimulatedVehicle:
         return GnssSample(
             east=east + float(self._rng.normal(0.0, noise)) if noise else east,
             north=north + float(self._rng.normal(0.0, noise)) if noise else north,
-            yaw=wrap_angle(self.state.pose.yaw + float(self._rng.normal(0.0, self.sensors.heading_noise))),
+            yaw=wrap_angle(
+                self.state.pose.yaw + float(self._rng.normal(0.0, self.sensors.heading_noise))
+            ),
         )
 
     def measure_steering(self) -> float:
