@@ -43,10 +43,6 @@ from dataclasses import dataclass, field
 from implementd.angles import wrap_angle
 from implementd.errors import ConfigError
 
-# Below this |v tan(delta) / L| * dt the arc is integrated as a straight segment (avoids 0/0).
-_STRAIGHT_TURN = 1e-9
-
-
 @dataclass(frozen=True, slots=True)
 class Pose2D:
     """A planar pose in the local ENU frame: position (m) and yaw (rad, CCW from east)."""
@@ -89,22 +85,21 @@ def antenna_from_rear_axle(pose: Pose2D, arm: LeverArm) -> tuple[float, float]:
 def propagate(
     pose: Pose2D, speed: float, steering_angle: float, wheelbase: float, dt: float
 ) -> Pose2D:
-    """Integrate the kinematic bicycle exactly over ``dt`` for constant speed and steering."""
+    """Integrate the kinematic bicycle exactly over ``dt`` for constant speed and steering.
+
+    The arc is written as its chord, d sinc(turn / 2), along the mean heading: exact, and free
+    of the R (sin - sin) cancellation that a huge radius causes on nearly straight arcs.
+    """
     distance = speed * dt
     turn = distance * math.tan(steering_angle) / wheelbase
-    if abs(turn) < _STRAIGHT_TURN:
-        mid = pose.yaw + 0.5 * turn
-        return Pose2D(
-            pose.x + distance * math.cos(mid),
-            pose.y + distance * math.sin(mid),
-            wrap_angle(pose.yaw + turn),
-        )
-    radius = distance / turn
-    yaw_end = pose.yaw + turn
+    half = 0.5 * turn
+    sinc = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
+    chord = distance * sinc
+    mid = pose.yaw + half
     return Pose2D(
-        pose.x + radius * (math.sin(yaw_end) - math.sin(pose.yaw)),
-        pose.y - radius * (math.cos(yaw_end) - math.cos(pose.yaw)),
-        wrap_angle(yaw_end),
+        pose.x + chord * math.cos(mid),
+        pose.y + chord * math.sin(mid),
+        wrap_angle(pose.yaw + turn),
     )
 
 
