@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from implementd.angles import wrap_angle
 from implementd.errors import ConfigError
 
+
 @dataclass(frozen=True, slots=True)
 class Pose2D:
     """A planar pose in the local ENU frame: position (m) and yaw (rad, CCW from east)."""
