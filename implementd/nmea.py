@@ -50,7 +50,8 @@ Units and ranges of what comes out
       field is unknown, not zero, and is accepted as None). A GGA may omit the trailing
       correction-age and station fields (12 or 13 fields, Saab R4); they read as None.
     * A position that is empty or zero-filled (``0000.0000,N,00000.0000,E``) is never a
-      position: ``ZERO_POSITION``, whatever the quality says.
+      position: ``ZERO_POSITION``, whatever the quality says. The quality is checked first,
+      so the usual zero-filled no-fix sentence (quality 0, gp-320fw.log) counts as ``NO_FIX``.
     * :class:`HeadingReading`: true heading in degrees clockwise from north in [0, 360) (360.0
       is read as 0.0) and yaw in radians CCW from east in (-pi, pi] through
       :func:`implementd.angles.heading_deg_to_yaw` (conventions.md, "World frame"). An empty
@@ -63,8 +64,10 @@ Units and ranges of what comes out
       ``EMPTY_SPEED``. At walking speed the course of a VTG is noise (hemi.log); it is passed
       on as printed and the consumer must gate it on speed.
     * Every other sentence (RMC, GSA, GSV, ZDA, GLL, proprietary ``$P...``) is counted as
-      ignored, not as an error. RMC in particular is not used: GGA carries everything RMC has
-      except the date and ground speed, and VTG carries the speed.
+      ignored, not as an error. RMC in particular is not used: GGA carries its position (with
+      the quality, altitude and satellite count RMC lacks) and VTG its speed and course; only
+      the date is lost. An RMC status V next to an RTK-fixed GGA (NMEA 4.1 ``,R,V`` tails)
+      therefore does not veto the GGA.
 """
 
 from __future__ import annotations
