@@ -1,0 +1,232 @@
+"""The daemon's configuration: one TOML file, every key checked at start-up.
+
+Units follow conventions.md: SI in the file (m, s, m/s, Hz) except where a key's name says
+otherwise (``*_deg``, ``*_deg_s``). Relative paths (DBC, path file, presets) are relative to the
+configuration file. An unknown key, a wrong type or an out-of-range value fails the load with a
+:class:`~implementd.errors.ConfigError` that names the dotted key.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from implementd.controller import ToolErrorSource
+from implementd.errors import ConfigError
+from implementd.estimation import LeverArm
+from implementd.geometry import ImplementGeometry
+from implementd.laws import BacksteppingGains, ClassicalGains, Gains, LawName, SteeringLimits
+from implementd.supervisor import SupervisorThresholds
+from implementd.tomlread import Table, load_toml
+
+STANDARD_BAUDRATES = (4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
+LAW_NAMES = tuple(law.value for law in LawName)
+
+
+@dataclass(frozen=True, slots=True)
+class GnssConfig:
+    port: str = "/dev/ttyUSB0"
+    baudrate: int = 115200
+    rate: float = 10.0
+    receiver_latency: float = 0.02
+    pairing_window: float = 0.05
+    max_line_length: int = 200
+
+
+@dataclass(frozen=True, slots=True)
+class CanConfig:
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int = 500_000
+    dbc: Path = Path("dbc/implementd.dbc")
+    speed_from_can: bool = True
+    missing_frames_timeout: float = 0.2
+    status_rate: float = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleConfig:
+    wheelbase: float = 1.2
+    max_steering_angle: float = math.radians(30.0)
+    max_steering_rate: float = math.radians(60.0)
+    antenna: LeverArm = field(default_factory=lambda: LeverArm(0.6, 0.0, 1.5))
+
+
+@dataclass(frozen=True, slots=True)
+class ControlConfig:
+    rate: float = 50.0
+    law: LawName = LawName.BACKSTEPPING
+    gains: Gains = field(default_factory=Gains.paper)
+    tool_error: ToolErrorSource = ToolErrorSource.FORMULA
+    min_speed: float = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class PathConfig:
+    file: Path | None = None
+    spacing: float = 0.1
+    smoothing_length: float = 4.0
+    capture_distance: float = 5.0
+
+
+@dataclass(frozen=True, slots=True)
+class DaemonConfig:
+    source: Path | None
+    gnss: GnssConfig
+    can: CanConfig
+    vehicle: VehicleConfig
+    control: ControlConfig
+    implement: ImplementGeometry
+    path: PathConfig
+    supervisor: SupervisorThresholds
+    summary_interval: float = 1.0
+
+    @property
+    def limits(self) -> SteeringLimits:
+        return SteeringLimits(max_angle=self.vehicle.max_steering_angle, min_speed=self.control.min_speed)
+
+
+def load_config(file: str | Path) -> DaemonConfig:
+    """Read and validate the daemon configuration."""
+    root = load_toml(file)
+    base = Path(file).resolve().parent
+    config = parse_config(root, base)
+    root.finish()
+    return config
+
+
+def _resolve(base: Path, text: str) -> Path:
+    candidate = Path(text).expanduser()
+    return candidate if candidate.is_absolute() else base / candidate
+
+
+def parse_config(root: Table, base: Path) -> DaemonConfig:
+    gt = root.table("gnss")
+    gnss = GnssConfig(
+        port=gt.string("port", "/dev/ttyUSB0"),
+        baudrate=gt.integer("baudrate", 115200, low=1200, high=4_000_000),
+        rate=gt.number("rate", 10.0, low=1.0, high=100.0, unit="Hz"),
+        receiver_latency=gt.number("receiver_latency", 0.02, low=0.0, high=1.0, unit="s"),
+        pairing_window=gt.number("pairing_window", 0.05, low=0.001, high=1.0, unit="s"),
+        max_line_length=gt.integer("max_line_length", 200, low=82, high=4096),
+    )
+    if gnss.baudrate not in STANDARD_BAUDRATES:
+        raise gt.fail("baudrate", f"must be a standard rate ({', '.join(map(str, STANDARD_BAUDRATES))})")
+    gt.finish()
+
+    ct = root.table("can")
+    can = CanConfig(
+        interface=ct.string("interface", "socketcan"),
+        channel=ct.string("channel", "can0"),
+        bitrate=ct.integer("bitrate", 500_000, low=10_000, high=1_000_000),
+        dbc=_resolve(base, ct.string("dbc", str(Path(__file__).resolve().parents[1] / "dbc" / "implementd.dbc"))),
+        speed_from_can=ct.string("speed_source", "can", choices=("can", "gnss")) == "can",
+        missing_frames_timeout=ct.number("missing_frames_timeout", 0.2, low=0.01, high=10.0, unit="s"),
+        status_rate=ct.number("status_rate", 10.0, low=1.0, high=50.0, unit="Hz"),
+    )
+    ct.finish()
+
+    vt = root.table("vehicle")
+    vehicle = VehicleConfig(
+        wheelbase=vt.number("wheelbase", 1.2, low=0.2, high=20.0, unit="m"),
+        max_steering_angle=math.radians(vt.number("max_steering_deg", 30.0, low=1.0, high=60.0, unit="deg")),
+        max_steering_rate=math.radians(
+            vt.number("max_steering_rate_deg_s", 60.0, low=1.0, high=1000.0, unit="deg/s")
+        ),
+        antenna=LeverArm(*(vt.numbers("antenna", length=3, unit="m") if "antenna" in vt else (0.6, 0.0, 1.5))),
+    )
+    if any(abs(value) > 20.0 for value in (vehicle.antenna.x, vehicle.antenna.y, vehicle.antenna.z)):
+        raise vt.fail("antenna", "each coordinate must be within 20 m of the rear axle")
+    vt.finish()
+
+    control = _parse_control(root.table("control"))
+    implement = _parse_implement(root.table("implement"))
+
+    pt = root.table("path")
+    path = PathConfig(
+        file=_resolve(base, pt.string("file")) if "file" in pt else None,
+        spacing=pt.number("spacing", 0.1, low=0.01, high=1.0, unit="m"),
+        smoothing_length=pt.number("smoothing_length", 4.0, low=0.0, high=50.0, unit="m"),
+        capture_distance=pt.number("capture_distance", 5.0, low=0.1, high=100.0, unit="m"),
+    )
+    pt.finish()
+
+    supervisor = _parse_supervisor(root.table("supervisor"), gnss.rate)
+    lt = root.table("logging")
+    summary = lt.number("summary_interval", 1.0, low=0.1, high=3600.0, unit="s")
+    lt.finish()
+    return DaemonConfig(
+        source=root.origin,
+        gnss=gnss,
+        can=can,
+        vehicle=vehicle,
+        control=control,
+        implement=implement,
+        path=path,
+        supervisor=supervisor,
+        summary_interval=summary,
+    )
+
+
+def _parse_control(table: Table) -> ControlConfig:
+    k_y = table.number("k_y", 0.21, low=0.0, low_open=True, high=10.0, unit="1/m")
+    k_theta = table.number("k_theta", 0.63, low=0.0, low_open=True, high=10.0, unit="1/m")
+    backstepping = BacksteppingGains(k_y=k_y, k_theta=k_theta)
+    matched = ClassicalGains.matching(backstepping)
+    classical = ClassicalGains(
+        kp=table.number("kp", matched.kp, low=0.0, low_open=True, high=100.0, unit="1/m^2"),
+        kd=table.number("kd", matched.kd, low=0.0, low_open=True, high=100.0, unit="1/m"),
+    )
+    control = ControlConfig(
+        rate=table.number("rate", 50.0, low=10.0, high=100.0, unit="Hz"),
+        law=LawName(table.string("law", "backstepping", choices=LAW_NAMES)),
+        gains=Gains(classical=classical, backstepping=backstepping),
+        tool_error=ToolErrorSource(table.string("tool_error", "formula", choices=("formula", "exact"))),
+        min_speed=table.number("min_speed", 0.05, low=0.0, low_open=True, high=5.0, unit="m/s"),
+    )
+    table.finish()
+    return control
+
+
+def _parse_implement(table: Table) -> ImplementGeometry:
+    implement = ImplementGeometry(
+        ts=table.number("ts", -2.5, low=-20.0, high=20.0, unit="m"),
+        ty=table.number("ty", -0.5, low=-20.0, high=20.0, unit="m"),
+        name=table.string("name", "rear-weeder"),
+        description=table.string("description", ""),
+    )
+    table.finish()
+    return implement
+
+
+def _parse_supervisor(table: Table, gnss_rate: float) -> SupervisorThresholds:
+    defaults = SupervisorThresholds()
+    qualities = (
+        frozenset(int(q) for q in table.numbers("fix_qualities"))
+        if "fix_qualities" in table
+        else defaults.fix_qualities
+    )
+    try:
+        thresholds = SupervisorThresholds(
+            gnss_period=1.0 / gnss_rate,
+            gnss_late=table.number("gnss_late", defaults.gnss_late, low=0.001, high=10.0, unit="s"),
+            fix_qualities=qualities,
+            fix_debounce=table.number("fix_debounce", defaults.fix_debounce, low=0.001, high=600.0, unit="s"),
+            heading_max_age=table.number("heading_max_age", defaults.heading_max_age, low=0.001, high=10.0, unit="s"),
+            encoder_max_age=table.number("encoder_max_age", defaults.encoder_max_age, low=0.001, high=10.0, unit="s"),
+            speed_max_age=table.number("speed_max_age", defaults.speed_max_age, low=0.001, high=10.0, unit="s"),
+            ecu_max_age=table.number("ecu_max_age", defaults.ecu_max_age, low=0.001, high=10.0, unit="s"),
+            can_send_failure_window=table.number(
+                "can_send_failure_window", defaults.can_send_failure_window, low=0.001, high=60.0, unit="s"
+            ),
+            max_tool_lateral=table.number("max_tool_error", defaults.max_tool_lateral, low=0.001, high=50.0, unit="m"),
+            capture_distance=table.number(
+                "capture_distance", defaults.capture_distance, low=0.001, high=50.0, unit="m"
+            ),
+            fault_hold=table.number("fault_hold", defaults.fault_hold, low=0.001, high=600.0, unit="s"),
+        )
+    except ConfigError as err:
+        raise table.fail(err.key, err.reason) from err
+    table.finish()
+    return thresholds

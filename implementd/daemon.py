@@ -1,0 +1,258 @@
+"""The steering daemon: thin asyncio wiring around :class:`implementd.runtime.ControlCore`.
+
+Theory of operation
+-------------------
+One event loop runs everything: the GNSS serial reader (``add_reader``, no thread), python-can's
+Notifier delivering frames on the loop, and the fixed-rate control loop. The control loop uses
+deadline scheduling on the loop's monotonic clock: tick k is due at t0 + k T; each tick sleeps
+until its deadline, and a tick that starts more than one period late skips the deadlines it
+missed (counted as overruns) instead of running a burst to catch up, so lateness never
+accumulates into drift. Each tick is ``core.tick(now)`` (estimator -> controller ->
+supervisor -> STEER_CMD frame) and one non-blocking ``send``; nothing on that path blocks.
+
+CTRL_STATUS goes out at ``can.status_rate``; mode transitions are logged with their reasons as
+they happen; a summary (rates, lateness, rejections, deviations) at ``logging.summary_interval``.
+
+Stopping (SIGTERM, SIGINT, :meth:`Daemon.stop`) sends disabled set-points at the measured angle
+before the CAN bus is closed, so the ECU sees the controller let go rather than fall silent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import structlog
+from structlog.typing import FilteringBoundLogger
+
+from implementd.canproto import load_protocol
+from implementd.config import DaemonConfig
+from implementd.io.can_io import CanLink, CanSettings
+from implementd.io.serial_gnss import GnssSerialSource, SerialSettings
+from implementd.nmea import NmeaReceiver
+from implementd.path import Path, load_path
+from implementd.runtime import ControlCore, TickOutput
+
+_LATENESS_WINDOW = 4096
+
+
+@dataclass(slots=True)
+class LoopStats:
+    """Control-loop timing, in seconds; lateness = tick start - deadline."""
+
+    ticks: int = 0
+    overruns: int = 0
+    sends_failed: int = 0
+    lateness: list[float] = field(default_factory=list)
+    work: list[float] = field(default_factory=list)
+    max_lateness: float = 0.0
+
+    def record(self, lateness: float, work: float) -> None:
+        self.ticks += 1
+        self.max_lateness = max(self.max_lateness, lateness)
+        self.lateness.append(lateness)
+        self.work.append(work)
+        if len(self.lateness) > _LATENESS_WINDOW:
+            del self.lateness[: len(self.lateness) - _LATENESS_WINDOW]
+            del self.work[: len(self.work) - _LATENESS_WINDOW]
+
+    def summary(self) -> dict[str, float | int]:
+        late = np.asarray(self.lateness) if self.lateness else np.zeros(1)
+        work = np.asarray(self.work) if self.work else np.zeros(1)
+        return {
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "sends_failed": self.sends_failed,
+            "lateness_p50_ms": round(float(np.percentile(late, 50)) * 1e3, 3),
+            "lateness_p99_ms": round(float(np.percentile(late, 99)) * 1e3, 3),
+            "lateness_max_ms": round(self.max_lateness * 1e3, 3),
+            "work_p99_ms": round(float(np.percentile(work, 99)) * 1e3, 3),
+        }
+
+
+class Daemon:
+    """Opens the inputs, runs the control loop, and lets go cleanly."""
+
+    def __init__(
+        self,
+        config: DaemonConfig,
+        *,
+        path: Path | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        logger: FilteringBoundLogger | None = None,
+    ) -> None:
+        self.config = config
+        self.log: FilteringBoundLogger = logger or structlog.get_logger("implementd.daemon")
+        self.clock = clock
+        protocol = load_protocol(config.can.dbc)
+        if path is None and config.path.file is not None:
+            path = load_path(
+                config.path.file,
+                spacing=config.path.spacing,
+                smoothing_length=config.path.smoothing_length,
+            )
+        self.core = ControlCore(config, protocol, path)
+        self.nmea = NmeaReceiver(max_line_length=config.gnss.max_line_length)
+        self.gnss = GnssSerialSource(
+            SerialSettings(port=config.gnss.port, baudrate=config.gnss.baudrate),
+            self.nmea,
+            self.core.on_gnss,
+            clock=clock,
+        )
+        self.can = CanLink(
+            CanSettings(
+                interface=config.can.interface,
+                channel=config.can.channel,
+                bitrate=config.can.bitrate,
+                missing_frames_timeout=config.can.missing_frames_timeout,
+            ),
+            protocol,
+            self.core.receiver,
+            self.core.on_can,
+            clock=clock,
+        )
+        self.stats = LoopStats()
+        self._stop = asyncio.Event()
+        self._tasks: list[asyncio.Task[None]] = []
+        self._ready_callbacks: list[Callable[[], None]] = []
+        self._tick_callbacks: list[Callable[[TickOutput], None]] = []
+
+    # -- public -------------------------------------------------------------------------------
+
+    def on_ready(self, callback: Callable[[], None]) -> None:
+        self._ready_callbacks.append(callback)
+
+    def on_tick(self, callback: Callable[[TickOutput], None]) -> None:
+        """Called after each tick's frame was handed to the bus (telemetry, watchdog, tests)."""
+        self._tick_callbacks.append(callback)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def engage(self) -> dict[str, object]:
+        result = self.core.request_engage(self.clock())
+        self.log.info(
+            "engage_requested", accepted=result.accepted, mode=result.mode.value, reasons=list(result.reasons)
+        )
+        return {"accepted": result.accepted, "mode": result.mode.value, "reasons": list(result.reasons)}
+
+    def disengage(self) -> dict[str, object]:
+        result = self.core.request_disengage(self.clock())
+        self.log.info("disengage_requested", mode=result.mode.value)
+        return {"accepted": result.accepted, "mode": result.mode.value, "reasons": list(result.reasons)}
+
+    async def run(self, *, install_signal_handlers: bool = False) -> None:
+        loop = asyncio.get_running_loop()
+        if install_signal_handlers:
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                loop.add_signal_handler(signum, self.stop)
+        await self.can.start()
+        self._tasks = [
+            asyncio.create_task(self.gnss.run(), name="gnss"),
+            asyncio.create_task(self._control_loop(), name="control"),
+            asyncio.create_task(self._summary_loop(), name="summary"),
+        ]
+        self.log.info(
+            "daemon_started",
+            rate_hz=self.config.control.rate,
+            law=self.core.settings.law.value,
+            implement=self.core.settings.implement.name,
+            serial=self.config.gnss.port,
+            can=f"{self.config.can.interface}:{self.config.can.channel}",
+        )
+        for callback in self._ready_callbacks:
+            callback()
+        try:
+            stop_waiter = asyncio.create_task(self._stop.wait())
+            done, _ = await asyncio.wait([stop_waiter, *self._tasks], return_when=asyncio.FIRST_COMPLETED)
+            for task in done:
+                if task is not stop_waiter and task.exception() is not None:
+                    self.log.error("task_failed", task=task.get_name(), error=repr(task.exception()))
+            stop_waiter.cancel()
+        finally:
+            await self._shutdown()
+
+    # -- internals ------------------------------------------------------------------------------
+
+    async def _shutdown(self) -> None:
+        for task in self._tasks:
+            if task.get_name() == "control":
+                task.cancel()
+        # Let go before closing: a few disabled frames at the measured angle.
+        for _ in range(3):
+            self.can.send(self.core.let_go(self.clock()))
+            await asyncio.sleep(1.0 / self.config.control.rate)
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        self.gnss.close()
+        await self.can.close()
+        self.log.info("daemon_stopped", **self.stats.summary())
+
+    async def _control_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = 1.0 / self.config.control.rate
+        status_every = max(1, round(self.config.control.rate / self.config.can.status_rate))
+        start = loop.time()
+        index = 0
+        while True:
+            index += 1
+            deadline = start + index * period
+            delay = deadline - loop.time()
+            if delay > 0.0:
+                await asyncio.sleep(delay)
+            began = loop.time()
+            lateness = began - deadline
+            if lateness > period:
+                skipped = math.floor(lateness / period)
+                self.stats.overruns += skipped
+                index += skipped
+            output = self.core.tick(self.clock())
+            if not self.can.send(output.setpoint):
+                self.stats.sends_failed += 1
+            if index % status_every == 0:
+                status = self.core.status_frame()
+                if status is not None:
+                    self.can.send(status)
+            self.stats.record(max(0.0, lateness), loop.time() - deadline)
+            for transition in output.decision.transitions:
+                self.log.warning(
+                    "mode_transition",
+                    from_mode=transition.from_mode.value,
+                    to_mode=transition.to_mode.value,
+                    event=transition.event.value,
+                    reason=transition.reason,
+                    faults=sorted(fault.value for fault in transition.faults),
+                )
+            for callback in self._tick_callbacks:
+                callback(output)
+
+    async def _summary_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.config.summary_interval)
+            output = self.core.last_output
+            result = output.result if output is not None else None
+            match = result.match if result is not None else None
+            self.log.info(
+                "summary",
+                mode=self.core.mode.value,
+                faults=sorted(f.value for f in output.decision.faults) if output is not None else [],
+                lateral_m=round(match.lateral, 4) if match is not None else None,
+                tool_lateral_m=round(result.tool_lateral, 4)
+                if result is not None and result.tool_lateral is not None
+                else None,
+                command_rad=round(output.angle, 5) if output is not None else None,
+                enabled=output.enabled if output is not None else False,
+                gnss_connected=self.gnss.connected,
+                can_rejected={k.value: v for k, v in self.core.receiver.rejections.items() if v},
+                nmea_rejected={k: v for k, v in self.nmea.stats.items() if k.startswith("rejected.") and v},
+                **self.stats.summary(),
+            )
