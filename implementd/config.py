@@ -84,7 +84,9 @@ class DaemonConfig:
 
     @property
     def limits(self) -> SteeringLimits:
-        return SteeringLimits(max_angle=self.vehicle.max_steering_angle, min_speed=self.control.min_speed)
+        return SteeringLimits(
+            max_angle=self.vehicle.max_steering_angle, min_speed=self.control.min_speed
+        )
 
 
 def load_config(file: str | Path) -> DaemonConfig:
@@ -112,7 +114,9 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
         max_line_length=gt.integer("max_line_length", 200, low=82, high=4096),
     )
     if gnss.baudrate not in STANDARD_BAUDRATES:
-        raise gt.fail("baudrate", f"must be a standard rate ({', '.join(map(str, STANDARD_BAUDRATES))})")
+        raise gt.fail(
+            "baudrate", f"must be a standard rate ({', '.join(map(str, STANDARD_BAUDRATES))})"
+        )
     gt.finish()
 
     ct = root.table("can")
@@ -120,9 +124,14 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
         interface=ct.string("interface", "socketcan"),
         channel=ct.string("channel", "can0"),
         bitrate=ct.integer("bitrate", 500_000, low=10_000, high=1_000_000),
-        dbc=_resolve(base, ct.string("dbc", str(Path(__file__).resolve().parents[1] / "dbc" / "implementd.dbc"))),
+        dbc=_resolve(
+            base,
+            ct.string("dbc", str(Path(__file__).resolve().parents[1] / "dbc" / "implementd.dbc")),
+        ),
         speed_from_can=ct.string("speed_source", "can", choices=("can", "gnss")) == "can",
-        missing_frames_timeout=ct.number("missing_frames_timeout", 0.2, low=0.01, high=10.0, unit="s"),
+        missing_frames_timeout=ct.number(
+            "missing_frames_timeout", 0.2, low=0.01, high=10.0, unit="s"
+        ),
         status_rate=ct.number("status_rate", 10.0, low=1.0, high=50.0, unit="Hz"),
     )
     ct.finish()
@@ -130,13 +139,19 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
     vt = root.table("vehicle")
     vehicle = VehicleConfig(
         wheelbase=vt.number("wheelbase", 1.2, low=0.2, high=20.0, unit="m"),
-        max_steering_angle=math.radians(vt.number("max_steering_deg", 30.0, low=1.0, high=60.0, unit="deg")),
+        max_steering_angle=math.radians(
+            vt.number("max_steering_deg", 30.0, low=1.0, high=60.0, unit="deg")
+        ),
         max_steering_rate=math.radians(
             vt.number("max_steering_rate_deg_s", 60.0, low=1.0, high=1000.0, unit="deg/s")
         ),
-        antenna=LeverArm(*(vt.numbers("antenna", length=3, unit="m") if "antenna" in vt else (0.6, 0.0, 1.5))),
+        antenna=LeverArm(
+            *(vt.numbers("antenna", length=3, unit="m") if "antenna" in vt else (0.6, 0.0, 1.5))
+        ),
     )
-    if any(abs(value) > 20.0 for value in (vehicle.antenna.x, vehicle.antenna.y, vehicle.antenna.z)):
+    if any(
+        abs(value) > 20.0 for value in (vehicle.antenna.x, vehicle.antenna.y, vehicle.antenna.z)
+    ):
         raise vt.fail("antenna", "each coordinate must be within 20 m of the rear axle")
     vt.finish()
 
@@ -182,7 +197,9 @@ def _parse_control(table: Table) -> ControlConfig:
         rate=table.number("rate", 50.0, low=10.0, high=100.0, unit="Hz"),
         law=LawName(table.string("law", "backstepping", choices=LAW_NAMES)),
         gains=Gains(classical=classical, backstepping=backstepping),
-        tool_error=ToolErrorSource(table.string("tool_error", "formula", choices=("formula", "exact"))),
+        tool_error=ToolErrorSource(
+            table.string("tool_error", "formula", choices=("formula", "exact"))
+        ),
         min_speed=table.number("min_speed", 0.05, low=0.0, low_open=True, high=5.0, unit="m/s"),
     )
     table.finish()
@@ -212,19 +229,37 @@ def _parse_supervisor(table: Table, gnss_rate: float) -> SupervisorThresholds:
             gnss_period=1.0 / gnss_rate,
             gnss_late=table.number("gnss_late", defaults.gnss_late, low=0.001, high=10.0, unit="s"),
             fix_qualities=qualities,
-            fix_debounce=table.number("fix_debounce", defaults.fix_debounce, low=0.001, high=600.0, unit="s"),
-            heading_max_age=table.number("heading_max_age", defaults.heading_max_age, low=0.001, high=10.0, unit="s"),
-            encoder_max_age=table.number("encoder_max_age", defaults.encoder_max_age, low=0.001, high=10.0, unit="s"),
-            speed_max_age=table.number("speed_max_age", defaults.speed_max_age, low=0.001, high=10.0, unit="s"),
-            ecu_max_age=table.number("ecu_max_age", defaults.ecu_max_age, low=0.001, high=10.0, unit="s"),
-            can_send_failure_window=table.number(
-                "can_send_failure_window", defaults.can_send_failure_window, low=0.001, high=60.0, unit="s"
+            fix_debounce=table.number(
+                "fix_debounce", defaults.fix_debounce, low=0.001, high=600.0, unit="s"
             ),
-            max_tool_lateral=table.number("max_tool_error", defaults.max_tool_lateral, low=0.001, high=50.0, unit="m"),
+            heading_max_age=table.number(
+                "heading_max_age", defaults.heading_max_age, low=0.001, high=10.0, unit="s"
+            ),
+            encoder_max_age=table.number(
+                "encoder_max_age", defaults.encoder_max_age, low=0.001, high=10.0, unit="s"
+            ),
+            speed_max_age=table.number(
+                "speed_max_age", defaults.speed_max_age, low=0.001, high=10.0, unit="s"
+            ),
+            ecu_max_age=table.number(
+                "ecu_max_age", defaults.ecu_max_age, low=0.001, high=10.0, unit="s"
+            ),
+            can_send_failure_window=table.number(
+                "can_send_failure_window",
+                defaults.can_send_failure_window,
+                low=0.001,
+                high=60.0,
+                unit="s",
+            ),
+            max_tool_lateral=table.number(
+                "max_tool_error", defaults.max_tool_lateral, low=0.001, high=50.0, unit="m"
+            ),
             capture_distance=table.number(
                 "capture_distance", defaults.capture_distance, low=0.001, high=50.0, unit="m"
             ),
-            fault_hold=table.number("fault_hold", defaults.fault_hold, low=0.001, high=600.0, unit="s"),
+            fault_hold=table.number(
+                "fault_hold", defaults.fault_hold, low=0.001, high=600.0, unit="s"
+            ),
         )
     except ConfigError as err:
         raise table.fail(err.key, err.reason) from err

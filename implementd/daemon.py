@@ -138,14 +138,25 @@ class Daemon:
     def engage(self) -> dict[str, object]:
         result = self.core.request_engage(self.clock())
         self.log.info(
-            "engage_requested", accepted=result.accepted, mode=result.mode.value, reasons=list(result.reasons)
+            "engage_requested",
+            accepted=result.accepted,
+            mode=result.mode.value,
+            reasons=list(result.reasons),
         )
-        return {"accepted": result.accepted, "mode": result.mode.value, "reasons": list(result.reasons)}
+        return {
+            "accepted": result.accepted,
+            "mode": result.mode.value,
+            "reasons": list(result.reasons),
+        }
 
     def disengage(self) -> dict[str, object]:
         result = self.core.request_disengage(self.clock())
         self.log.info("disengage_requested", mode=result.mode.value)
-        return {"accepted": result.accepted, "mode": result.mode.value, "reasons": list(result.reasons)}
+        return {
+            "accepted": result.accepted,
+            "mode": result.mode.value,
+            "reasons": list(result.reasons),
+        }
 
     async def run(self, *, install_signal_handlers: bool = False) -> None:
         loop = asyncio.get_running_loop()
@@ -170,10 +181,14 @@ class Daemon:
             callback()
         try:
             stop_waiter = asyncio.create_task(self._stop.wait())
-            done, _ = await asyncio.wait([stop_waiter, *self._tasks], return_when=asyncio.FIRST_COMPLETED)
+            done, _ = await asyncio.wait(
+                [stop_waiter, *self._tasks], return_when=asyncio.FIRST_COMPLETED
+            )
             for task in done:
                 if task is not stop_waiter and task.exception() is not None:
-                    self.log.error("task_failed", task=task.get_name(), error=repr(task.exception()))
+                    self.log.error(
+                        "task_failed", task=task.get_name(), error=repr(task.exception())
+                    )
             stop_waiter.cancel()
         finally:
             await self._shutdown()
@@ -244,7 +259,9 @@ class Daemon:
             self.log.info(
                 "summary",
                 mode=self.core.mode.value,
-                faults=sorted(f.value for f in output.decision.faults) if output is not None else [],
+                faults=sorted(f.value for f in output.decision.faults)
+                if output is not None
+                else [],
                 lateral_m=round(match.lateral, 4) if match is not None else None,
                 tool_lateral_m=round(result.tool_lateral, 4)
                 if result is not None and result.tool_lateral is not None
@@ -253,6 +270,8 @@ class Daemon:
                 enabled=output.enabled if output is not None else False,
                 gnss_connected=self.gnss.connected,
                 can_rejected={k.value: v for k, v in self.core.receiver.rejections.items() if v},
-                nmea_rejected={k: v for k, v in self.nmea.stats.items() if k.startswith("rejected.") and v},
+                nmea_rejected={
+                    k: v for k, v in self.nmea.stats.items() if k.startswith("rejected.") and v
+                },
                 **self.stats.summary(),
             )

@@ -134,9 +134,14 @@ class ControlCore:
     def load_path(self, path: Path) -> None:
         """Install a path (between ticks); the estimator and trackers start afresh."""
         if path.datum is None:
-            raise ConfigError("path.file", f"path '{path.name}' has no datum: GNSS positions cannot be placed on it")
+            raise ConfigError(
+                "path.file",
+                f"path '{path.name}' has no datum: GNSS positions cannot be placed on it",
+            )
         self._datum = path.datum
-        self.controller = Controller(path, self._settings, capture_distance=self.config.path.capture_distance)
+        self.controller = Controller(
+            path, self._settings, capture_distance=self.config.path.capture_distance
+        )
         self.estimator.invalidate()
 
     def apply_settings(self, settings: ControlSettings) -> None:
@@ -206,7 +211,11 @@ class ControlCore:
         measured = self.measured_angle(now)
         angle = measured if measured is not None else 0.0
         enabled = False
-        if decision.command is CommandKind.LAW and result is not None and result.command is not None:
+        if (
+            decision.command is CommandKind.LAW
+            and result is not None
+            and result.command is not None
+        ):
             law_angle = result.command.angle
             if law_angle is not None:
                 angle, enabled = law_angle, True
