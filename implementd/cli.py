@@ -118,6 +118,26 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0 if all(check.passed for check in reproduction.checks) or not args.strict else 1
 
 
+def _cmd_gnss_decode(args: argparse.Namespace) -> int:
+    from implementd.gnss_decode import run
+
+    return run(args.files, sys.stdout, max_line_length=args.max_line_length)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from implementd.config import load_config
+    from implementd.daemon import Daemon
+    from implementd.logs import configure_logging
+
+    configure_logging(json=args.json_logs, level=args.log_level)
+    config = load_config(args.config)
+    daemon = Daemon(config)
+    asyncio.run(daemon.run(install_signal_handlers=True))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="implementd", description=__doc__.splitlines()[0] if __doc__ else None
@@ -147,6 +167,28 @@ def build_parser() -> argparse.ArgumentParser:
         "--strict", action="store_true", help="exit 1 when a claim of the paper is not reproduced"
     )
     paper.set_defaults(handler=_cmd_paper)
+
+    gnss = sub.add_parser("gnss", help="GNSS tools")
+    gnss_sub = gnss.add_subparsers(dest="gnss_command", required=True)
+    decode = gnss_sub.add_parser(
+        "decode", help="decode NMEA logs: one JSON line per fix or heading"
+    )
+    from implementd.gnss_decode import add_arguments
+
+    add_arguments(decode)
+    decode.set_defaults(handler=_cmd_gnss_decode)
+
+    run = sub.add_parser("run", help="run the steering daemon")
+    run.add_argument("--config", required=True, help="daemon configuration TOML")
+    run.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    logs = run.add_mutually_exclusive_group()
+    logs.add_argument(
+        "--json-logs", action="store_true", default=None, help="JSON log lines (default off a tty)"
+    )
+    logs.add_argument(
+        "--console-logs", action="store_false", dest="json_logs", help="human-readable logs"
+    )
+    run.set_defaults(handler=_cmd_run)
     return parser
 
 
