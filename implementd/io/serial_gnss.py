@@ -333,8 +333,11 @@ class GnssSerialSource:
                     if problem is not None:
                         return problem
             return lost.result()
+        except BaseException:  # cancelled: no more deliveries, just let go of the port
+            self._detach(flush=False)
+            raise
         finally:
-            self._detach(flush=not self._closed)
+            self._detach(flush=not self._closed)  # a no-op after the except
 
     def _path_problem(self, device: int) -> str | None:
         try:
