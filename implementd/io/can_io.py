@@ -1,0 +1,666 @@
+"""CAN bus link: python-can to open the bus, ``can.Notifier`` on the event loop to read it.
+
+Theory of operation
+-------------------
+:class:`CanLink` is the asyncio shell around the sans-IO :class:`implementd.canproto.CanReceiver`
+(validation, counters, bus health) and the :class:`~implementd.canproto.CanProtocol` encoders.
+It lives on the daemon's single event loop next to a 50-100 Hz control loop, so nothing here
+blocks that loop for long:
+
+* **Open** (:meth:`CanLink.start`, :meth:`CanLink.reopen`): ``can.Bus(interface, channel,
+  bitrate, receive_own_messages)`` with ``ignore_config=True`` (a stray ``~/.canrc`` or
+  ``CAN_INTERFACE`` must not change what the daemon opens) runs in the loop's default executor,
+  because some adapters (USB) take seconds to open. An open abandoned by cancellation shuts its
+  bus down when the worker finishes.
+* **Filters**: on SocketCAN, with ``kernel_filters``, the DBC's receive IDs
+  (:meth:`CanProtocol.receive_filters` for the receiver's node) become ``CAN_RAW_FILTER`` kernel
+  filters, so a flood of foreign IDs never wakes the process. Error frames are governed by the
+  separate ``CAN_RAW_ERR_FILTER`` mask, which python-can sets to all classes unless
+  ``ignore_rx_error_frames`` (passed explicitly False here), so they still reach
+  :class:`BusHealth`. If the kernel refuses the filters, python-can would fall back to filtering
+  in software, which drops error frames: the filters are then removed and a warning logged.
+  Other interfaces get no filters (python-can would filter them in software, after the read,
+  and drop their error frames); the receiver rejects foreign IDs itself.
+* **Read**: ``can.Notifier(bus, [listener], loop=loop)``. A bus with a file descriptor
+  (SocketCAN) is watched with ``loop.add_reader`` (one ``recv(0)`` per readiness callback, so
+  a flood is interleaved with the control loop's timers); others are read by the Notifier's
+  thread, which hands each frame to the loop with ``call_soon_threadsafe``. Either way the
+  listener runs on the loop: each frame is stamped with ``clock()`` when the loop handles it
+  (monotonic seconds; never the frame's own timestamp, which is wall-clock or absent), then
+  :meth:`CanReceiver.classify`; an accepted reading goes to ``on_reading`` synchronously, in
+  bus order. A rejected frame is only counted: at most ``_DEBUG_PER_WINDOW`` debug lines and
+  one ``can_frames_rejected`` warning (counts per reason) per ``LOG_SUMMARY_INTERVAL`` seconds,
+  so 10,000 bad frames a second cost counters, not log lines. Error frames are rejections
+  (``error_frame``) that the receiver has already handed to :class:`BusHealth`.
+* **Receive failure**: python-can's thread calls ``listener.on_error(exc)`` and dies; for the
+  descriptor path a subclass of the Notifier routes a ``recv`` exception (``OSError`` /
+  ``CanOperationError`` when the interface goes down) to ``on_error`` the same way instead of
+  leaving it to the loop's exception handler. ``on_error`` logs ``can_receive_failed``, stops
+  the Notifier and marks the link failed; the bus stays allocated (sends are still tried)
+  until the daemon calls :meth:`CanLink.reopen`.
+* **Watchdog** (:meth:`CanLink.watchdog`): True when no frame at all (accepted, rejected or
+  error frame) has been handled for ``missing_frames_timeout`` seconds since the last one (or
+  since the open), or the link is closed or failed, or the Notifier stopped or recorded an
+  exception. It does not trust the Notifier to report its own death: a silent reader shows up
+  as silence. Transitions are logged once (``can_inputs_stale`` / ``can_inputs_resumed``).
+* **Send** (:meth:`CanLink.send`): ``bus.send(msg, timeout=0)``, never blocking, never
+  raising. Any exception (``CanOperationError`` carrying ENOBUFS when the transmit queue is
+  full, ENETDOWN when the interface is down, a closed bus, or anything unexpected) is recorded
+  with :meth:`BusHealth.send_failed` and its reason; success with :meth:`BusHealth.send_ok`.
+  A failure streak logs one warning at its start, at most one summary per
+  ``LOG_SUMMARY_INTERVAL``, and one info line when sends succeed again.
+* **Reopen** (:meth:`CanLink.reopen`): shut the Notifier and bus down, then recreate them; the
+  first attempt is immediate, then exponential backoff from ``reopen_initial`` doubling to
+  ``reopen_max``. :meth:`CanLink.close` (or cancellation) ends a reopen in progress.
+* **Close**: the Notifier is stopped first (its thread is joined in a worker thread, bounded
+  by the thread's ``_NOTIFIER_POLL`` receive timeout) and only then is the bus shut down, so
+  the thread never reads a closed bus. Frames still queued for the loop are dropped; after
+  ``close()`` returns, ``on_reading`` is not called again until the next open.
+
+Logging goes through structlog (``structlog.get_logger(__name__)`` unless a logger is given);
+this module never configures logging. Times are float seconds of the injected ``clock``
+(``time.monotonic`` by default); backoff sleeps use the event loop's clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final, TypedDict
+
+import can
+import structlog
+from structlog.typing import FilteringBoundLogger
+
+from implementd.canproto import (
+    BusHealthSnapshot,
+    CanProtocol,
+    CanReceiver,
+    Reading,
+    RejectReason,
+)
+from implementd.errors import ConfigError
+
+__all__ = ["LOG_SUMMARY_INTERVAL", "CanLink", "CanLinkStats", "CanSettings"]
+
+_KEY: Final = "can"
+LOG_SUMMARY_INTERVAL: Final = 1.0  # s between rejected-frame / send-failure summaries
+_DEBUG_PER_WINDOW: Final = 10  # debug lines for rejected frames per summary window
+_NOTIFIER_POLL: Final = 0.05  # s, recv timeout of the Notifier's thread: bounds close()
+_STOP_JOIN: Final = 2.0  # s, longest wait for the Notifier's thread on close
+_MAX_BITRATE: Final = 1_000_000  # classic CAN
+
+
+def _seconds(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{_KEY}.{name}", f"must be a number of seconds, got {value!r}")
+    if not math.isfinite(value) or value <= 0.0:
+        raise ConfigError(f"{_KEY}.{name}", f"must be finite and > 0, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True, slots=True)
+class CanSettings:
+    """Which bus to open and how to watch it.
+
+    ``interface`` is a python-can interface name (``socketcan``, ``virtual``, ``pcan``...),
+    ``channel`` its channel (``can0``); ``bitrate`` in bit/s (ignored by SocketCAN, where
+    ``ip link`` sets it). ``kernel_filters``: install the DBC's receive IDs as SocketCAN kernel
+    filters. Seconds for ``missing_frames_timeout`` (watchdog) and the reopen backoff.
+    """
+
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int = 500_000
+    receive_own_messages: bool = False
+    kernel_filters: bool = True
+    missing_frames_timeout: float = 0.2
+    reopen_initial: float = 0.1
+    reopen_max: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.interface, str) or self.interface not in can.VALID_INTERFACES:
+            raise ConfigError(
+                f"{_KEY}.interface",
+                f"must be one of python-can's interfaces {sorted(can.VALID_INTERFACES)}, "
+                f"got {self.interface!r}",
+            )
+        if not isinstance(self.channel, str) or not self.channel.strip():
+            raise ConfigError(
+                f"{_KEY}.channel", f"must be a non-empty string, got {self.channel!r}"
+            )
+        if isinstance(self.bitrate, bool) or not isinstance(self.bitrate, int):
+            raise ConfigError(
+                f"{_KEY}.bitrate", f"must be an integer (bit/s), got {self.bitrate!r}"
+            )
+        if not 1 <= self.bitrate <= _MAX_BITRATE:
+            raise ConfigError(f"{_KEY}.bitrate", f"must be 1..{_MAX_BITRATE}, got {self.bitrate}")
+        for name in ("receive_own_messages", "kernel_filters"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(
+                    f"{_KEY}.{name}", f"must be true or false, got {getattr(self, name)!r}"
+                )
+        _seconds("missing_frames_timeout", self.missing_frames_timeout)
+        initial = _seconds("reopen_initial", self.reopen_initial)
+        if _seconds("reopen_max", self.reopen_max) < initial:
+            raise ConfigError(
+                f"{_KEY}.reopen_max",
+                f"must be >= reopen_initial ({initial}), got {self.reopen_max}",
+            )
+
+
+class CanLinkStats(TypedDict):
+    """A snapshot of :attr:`CanLink.stats`. Counts since construction (across reopens)."""
+
+    interface: str
+    channel: str
+    open: bool  # a bus is allocated
+    failed: bool  # the receive side failed; waiting for reopen()
+    kernel_filters: bool  # DBC kernel filters installed on the current bus
+    frames_received: int  # every frame the listener handled (incl. error frames)
+    frames_accepted: int  # readings handed to on_reading
+    frames_rejected: int
+    rejected: dict[str, int]  # per RejectReason value, non-zero only
+    sends_ok: int
+    sends_failed: int
+    notifier_errors: int  # receive failures reported through on_error
+    callback_errors: int  # exceptions raised by on_reading
+    opens: int  # successful opens (start or reopen)
+    reopen_attempts: int
+    last_error: str | None  # the latest open, receive or send failure, for humans
+
+
+def _describe(exc: BaseException) -> str:
+    """``Type[ERRNO]: message`` for the log and BusHealth."""
+    code = getattr(exc, "error_code", None)
+    if code is None and isinstance(exc, OSError):
+        code = exc.errno
+    name = errno.errorcode.get(code) if isinstance(code, int) else None
+    tag = f"[{name}]" if name else ""
+    text = str(exc) or "no message"
+    return f"{type(exc).__name__}{tag}: {text}"
+
+
+def _has_fileno(bus: can.BusABC) -> bool:
+    # Mirrors can.Notifier.add_bus: with a loop, a bus with a descriptor uses add_reader.
+    try:
+        return bus.fileno() >= 0
+    except NotImplementedError:
+        return False
+
+
+class _Notifier(can.Notifier):
+    """A Notifier whose descriptor path reports ``recv`` errors to ``on_error``.
+
+    can.Notifier's thread path catches a receive exception and calls the listeners'
+    ``on_error``; its ``add_reader`` path lets the exception escape into the event loop's
+    exception handler, where nobody sees the link die. This makes both paths alike.
+    """
+
+    def _on_message_available(self, bus: can.BusABC) -> None:
+        try:
+            msg = bus.recv(0)
+        except Exception as exc:
+            self.exception = exc
+            self._on_error(exc)
+            return
+        if msg is not None:
+            self._on_message_received(msg)
+
+
+class _Listener(can.Listener):
+    """Forwards to its CanLink while active; one per opened bus."""
+
+    def __init__(self, link: CanLink, generation: int) -> None:
+        self.link = link
+        self.generation = generation
+        self.active = True
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self.active:
+            self.link._on_frame(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        if self.active:
+            self.link._on_receive_error(self, exc)
+
+    def stop(self) -> None:
+        self.active = False
+
+
+class _OpenAttempt:
+    """Hand-over between the executor thread that opens the bus and the loop that awaits it."""
+
+    __slots__ = ("abandoned", "bus")
+
+    def __init__(self) -> None:
+        self.abandoned = False
+        self.bus: can.BusABC | None = None
+
+
+class CanLink:
+    """One CAN bus for the daemon: readings in, set-points out. See the module doc."""
+
+    def __init__(
+        self,
+        settings: CanSettings,
+        protocol: CanProtocol,
+        receiver: CanReceiver,
+        on_reading: Callable[[Reading], None],
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        logger: FilteringBoundLogger | None = None,
+    ) -> None:
+        if receiver.protocol is not protocol:
+            raise ValueError("the receiver must be built on the same CanProtocol as the link")
+        self._settings = settings
+        self._protocol = protocol
+        self._receiver = receiver
+        self._on_reading = on_reading
+        self._clock = clock
+        self._log: FilteringBoundLogger = (
+            logger if logger is not None else structlog.get_logger(__name__)
+        )
+        self._lock = asyncio.Lock()
+        self._epoch = 0  # bumped by close(): a reopen() in progress gives up
+        self._generation = 0
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+        self._listener: _Listener | None = None
+        self._threaded = False
+        self._filtered = False
+        self._failed = False
+        self._opened_at: float | None = None
+        self._last_frame_at: float | None = None
+        self._stale_reported = False
+        # counters
+        self._frames_received = 0
+        self._frames_accepted = 0
+        self._rejected: dict[RejectReason, int] = {}
+        self._sends_ok = 0
+        self._sends_failed = 0
+        self._notifier_errors = 0
+        self._callback_errors = 0
+        self._opens = 0
+        self._reopen_attempts = 0
+        self._last_error: str | None = None
+        # rate-limited logging windows
+        self._window_start = -math.inf
+        self._window_rejected: dict[RejectReason, int] = {}
+        self._window_debug = 0
+        self._send_streak = 0  # consecutive send failures
+        self._send_summary_at = -math.inf
+        self._send_summary_count = 0
+
+    # -- state -------------------------------------------------------------------------------
+
+    @property
+    def settings(self) -> CanSettings:
+        return self._settings
+
+    @property
+    def is_open(self) -> bool:
+        """A bus is allocated (it may have failed; see :attr:`failed`)."""
+        return self._bus is not None
+
+    @property
+    def failed(self) -> bool:
+        """The receive side failed (Notifier error); :meth:`reopen` brings it back."""
+        return self._failed
+
+    @property
+    def last_error(self) -> str | None:
+        return self._last_error
+
+    def health(self, now: float) -> BusHealthSnapshot:
+        """Controller state from error frames, and send outcomes (the receiver's BusHealth)."""
+        return self._receiver.bus_health.snapshot(now)
+
+    @property
+    def stats(self) -> CanLinkStats:
+        settings = self._settings
+        return CanLinkStats(
+            interface=settings.interface,
+            channel=settings.channel,
+            open=self.is_open,
+            failed=self._failed,
+            kernel_filters=self._filtered,
+            frames_received=self._frames_received,
+            frames_accepted=self._frames_accepted,
+            frames_rejected=self._frames_received - self._frames_accepted,
+            rejected={r.value: n for r, n in self._rejected.items() if n},
+            sends_ok=self._sends_ok,
+            sends_failed=self._sends_failed,
+            notifier_errors=self._notifier_errors,
+            callback_errors=self._callback_errors,
+            opens=self._opens,
+            reopen_attempts=self._reopen_attempts,
+            last_error=self._last_error,
+        )
+
+    def watchdog(self, now: float) -> bool:
+        """True if the inputs must be treated as stale (see the module doc). Call every tick."""
+        self._flush_rejections(now, force=False)
+        stale = self._inputs_stale(now)
+        if stale != self._stale_reported:
+            self._stale_reported = stale
+            if stale:
+                self._log.warning(
+                    "can_inputs_stale",
+                    channel=self._settings.channel,
+                    reason=self._stale_reason(now),
+                    last_frame_at=self._last_frame_at,
+                )
+            else:
+                self._log.info("can_inputs_resumed", channel=self._settings.channel)
+        return stale
+
+    def _inputs_stale(self, now: float) -> bool:
+        notifier = self._notifier
+        if self._bus is None or notifier is None or self._failed:
+            return True
+        if notifier.stopped or notifier.exception is not None:
+            return True
+        last = self._last_frame_at if self._last_frame_at is not None else self._opened_at
+        if last is None:  # pragma: no cover - set together with the bus
+            return True
+        # Written so that a NaN ``now`` reads as stale.
+        return not now - last <= self._settings.missing_frames_timeout
+
+    def _stale_reason(self, now: float) -> str:
+        notifier = self._notifier
+        if self._bus is None or notifier is None:
+            return "closed"
+        if self._failed or notifier.exception is not None:
+            return "receive failed"
+        if notifier.stopped:
+            return "notifier stopped"
+        if self._last_frame_at is None:
+            return "no frame since open"
+        return f"no frame for {now - self._last_frame_at:.3f} s"
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Open the bus, install filters, start the Notifier on the running loop.
+
+        No-op if already open. Raises ``can.CanInitializationError`` (from the underlying
+        error) if the bus cannot be opened; :meth:`reopen` retries with backoff.
+        """
+        async with self._lock:
+            if self._bus is not None:
+                return
+            try:
+                await self._open()
+            except can.CanInitializationError as err:
+                self._last_error = f"open: {_describe(err)}"
+                raise
+
+    async def reopen(self, *, max_attempts: int | None = None) -> bool:
+        """Shut the bus and Notifier down and recreate them, retrying with backoff.
+
+        Returns True once open, False after ``max_attempts`` failed attempts (None: until it
+        succeeds) or if :meth:`close` is called meanwhile. Cancellable.
+        """
+        if max_attempts is not None and max_attempts < 1:
+            raise ValueError(f"max_attempts must be >= 1 or None, got {max_attempts}")
+        settings = self._settings
+        epoch = self._epoch
+        delay = settings.reopen_initial
+        attempt = 0
+        while True:
+            async with self._lock:
+                if self._epoch != epoch:
+                    return False
+                await self._teardown()
+                attempt += 1
+                self._reopen_attempts += 1
+                try:
+                    await self._open()
+                except can.CanInitializationError as err:
+                    self._last_error = f"open: {_describe(err)}"
+                    log = self._log.warning if attempt == 1 else self._log.debug
+                    log(
+                        "can_reopen_failed",
+                        channel=settings.channel,
+                        error=self._last_error,
+                        attempt=attempt,
+                        retry_in=delay,
+                    )
+                else:
+                    return True
+            if max_attempts is not None and attempt >= max_attempts:
+                return False
+            await asyncio.sleep(delay)
+            delay = min(2.0 * delay, settings.reopen_max)
+
+    async def close(self) -> None:
+        """Stop the Notifier, shut the bus down. Idempotent; :meth:`reopen` may follow."""
+        self._epoch += 1
+        async with self._lock:
+            await self._teardown()
+        self._flush_rejections(self._clock(), force=True)
+
+    async def _open(self) -> None:
+        """Open a bus and start reading it. Raises ``can.CanInitializationError``."""
+        loop = asyncio.get_running_loop()
+        settings = self._settings
+        bus = await self._create_bus(loop)
+        try:
+            filtered = self._install_filters(bus)
+            self._generation += 1
+            listener = _Listener(self, self._generation)
+            threaded = not _has_fileno(bus)
+            notifier = _Notifier(bus, [listener], timeout=_NOTIFIER_POLL, loop=loop)
+        except Exception as err:
+            self._shutdown_bus(bus)
+            raise can.CanInitializationError(f"cannot start reading: {_describe(err)}") from err
+        self._bus, self._notifier, self._listener = bus, notifier, listener
+        self._threaded, self._filtered, self._failed = threaded, filtered, False
+        self._opened_at = self._clock()
+        self._last_frame_at = None
+        self._opens += 1
+        self._log.info(
+            "can_bus_opened",
+            interface=settings.interface,
+            channel=settings.channel,
+            bitrate=settings.bitrate,
+            kernel_filters=filtered,
+            reader="thread" if threaded else "fd",
+            opens=self._opens,
+        )
+
+    async def _create_bus(self, loop: asyncio.AbstractEventLoop) -> can.BusABC:
+        attempt = _OpenAttempt()
+        future = loop.run_in_executor(None, self._create_bus_blocking, attempt)
+        try:
+            return await asyncio.shield(future)
+        except asyncio.CancelledError:
+            # The worker cannot be interrupted: shut down whatever it opens.
+            attempt.abandoned = True
+            future.add_done_callback(lambda _: self._abandon(attempt))
+            raise
+        except can.CanInitializationError:
+            raise
+        except Exception as err:  # OSError (ENODEV), ValueError, NotImplementedError...
+            raise can.CanInitializationError(
+                f"cannot open {self._settings.interface} channel {self._settings.channel!r}: "
+                f"{_describe(err)}"
+            ) from err
+
+    def _abandon(self, attempt: _OpenAttempt) -> None:
+        if attempt.bus is not None:
+            self._shutdown_bus(attempt.bus)
+            attempt.bus = None
+
+    def _create_bus_blocking(self, attempt: _OpenAttempt) -> can.BusABC:
+        settings = self._settings
+        extra: dict[str, bool] = {}
+        if settings.interface == "socketcan":
+            extra["ignore_rx_error_frames"] = False  # keep CAN_RAW_ERR_FILTER = all classes
+        bus = can.Bus(
+            interface=settings.interface,
+            channel=settings.channel,
+            bitrate=settings.bitrate,
+            receive_own_messages=settings.receive_own_messages,
+            ignore_config=True,
+            **extra,
+        )
+        attempt.bus = bus
+        return bus
+
+    def _install_filters(self, bus: can.BusABC) -> bool:
+        settings = self._settings
+        if not settings.kernel_filters or settings.interface != "socketcan":
+            return False
+        bus.set_filters(self._protocol.receive_filters(self._receiver.node))
+        # python-can falls back to software filtering when the kernel refuses; software
+        # filters would drop error frames, so receive everything instead.
+        if getattr(bus, "_is_filtered", True) is False:
+            bus.set_filters(None)
+            self._log.warning(
+                "can_kernel_filters_refused", channel=settings.channel, fallback="no filters"
+            )
+            return False
+        return True
+
+    async def _teardown(self) -> None:
+        bus, notifier, listener = self._bus, self._notifier, self._listener
+        self._bus = self._notifier = self._listener = None
+        self._filtered = False
+        if listener is not None:
+            listener.active = False  # frames still queued for the loop are dropped
+        if notifier is not None and not notifier.stopped:
+            try:
+                if self._threaded:
+                    await asyncio.to_thread(notifier.stop, _STOP_JOIN)
+                else:
+                    notifier.stop(0.0)  # removes the loop reader; must run on the loop
+            except Exception as err:  # pragma: no cover - python-can's stop does not raise
+                self._log.debug("can_notifier_stop_failed", error=_describe(err))
+        if bus is not None:
+            self._shutdown_bus(bus)
+            self._log.info("can_bus_closed", channel=self._settings.channel)
+
+    def _shutdown_bus(self, bus: can.BusABC) -> None:
+        try:
+            bus.shutdown()
+        except Exception as err:
+            self._log.debug(
+                "can_bus_shutdown_failed", channel=self._settings.channel, error=_describe(err)
+            )
+
+    # -- receive (on the loop) ---------------------------------------------------------------
+
+    def _on_frame(self, msg: can.Message) -> None:
+        now = self._clock()
+        self._last_frame_at = now
+        self._frames_received += 1
+        verdict = self._receiver.classify(msg, now)
+        reading = verdict.reading
+        if reading is not None:
+            self._frames_accepted += 1
+            try:
+                self._on_reading(reading)
+            except Exception as err:
+                self._callback_errors += 1
+                count = self._callback_errors
+                if count & (count - 1) == 0:  # 1, 2, 4, 8, ...: visible but bounded
+                    self._log.error(
+                        "can_reading_callback_failed",
+                        error=repr(err),
+                        count=count,
+                        exc_info=True,
+                    )
+            return
+        reason = verdict.reason if verdict.reason is not None else RejectReason.UNDECODABLE
+        self._rejected[reason] = self._rejected.get(reason, 0) + 1
+        self._window_rejected[reason] = self._window_rejected.get(reason, 0) + 1
+        if self._window_debug < _DEBUG_PER_WINDOW:
+            self._window_debug += 1
+            self._log.debug(
+                "can_frame_rejected",
+                reason=reason.value,
+                can_id=f"0x{msg.arbitration_id:X}",
+                dlc=msg.dlc,
+            )
+        if now - self._window_start >= LOG_SUMMARY_INTERVAL:
+            self._flush_rejections(now, force=True)
+
+    def _flush_rejections(self, now: float, *, force: bool) -> None:
+        if not force and not now - self._window_start >= LOG_SUMMARY_INTERVAL:
+            return
+        if self._window_rejected:
+            total = sum(self._window_rejected.values())
+            self._log.warning(
+                "can_frames_rejected",
+                channel=self._settings.channel,
+                total=total,
+                by_reason={r.value: n for r, n in self._window_rejected.items()},
+                debug_suppressed=max(0, total - self._window_debug),
+                since=None if math.isinf(self._window_start) else self._window_start,
+            )
+        self._window_rejected = {}
+        self._window_debug = 0
+        self._window_start = now
+
+    def _on_receive_error(self, listener: _Listener, exc: Exception) -> None:
+        if listener is not self._listener:  # pragma: no cover - inactive listeners are muted
+            return
+        self._notifier_errors += 1
+        self._failed = True
+        self._last_error = f"receive: {_describe(exc)}"
+        self._log.error(
+            "can_receive_failed",
+            channel=self._settings.channel,
+            error=self._last_error,
+            notifier_errors=self._notifier_errors,
+        )
+        notifier = self._notifier
+        if notifier is not None and not notifier.stopped:
+            # The thread has already ended; for the descriptor path this removes the reader,
+            # so a descriptor stuck in error cannot spin the loop.
+            notifier.stop(0.0)
+
+    # -- send --------------------------------------------------------------------------------
+
+    def send(self, msg: can.Message) -> bool:
+        """Transmit ``msg`` without blocking. Never raises; returns True if the bus took it."""
+        bus = self._bus
+        if bus is None:
+            return self._send_failed("link closed", self._clock())
+        try:
+            bus.send(msg, timeout=0.0)
+        except Exception as err:  # CanOperationError (ENOBUFS, ENETDOWN), OSError, closed bus
+            return self._send_failed(_describe(err), self._clock())
+        now = self._clock()
+        self._sends_ok += 1
+        self._receiver.bus_health.send_ok(now)
+        if self._send_streak:
+            self._log.info(
+                "can_send_recovered", channel=self._settings.channel, failures=self._send_streak
+            )
+            self._send_streak = 0
+        return True
+
+    def _send_failed(self, reason: str, now: float) -> bool:
+        self._sends_failed += 1
+        self._receiver.bus_health.send_failed(reason, now)
+        self._last_error = f"send: {reason}"
+        self._send_streak += 1
+        self._send_summary_count += 1
+        if self._send_streak == 1 or now - self._send_summary_at >= LOG_SUMMARY_INTERVAL:
+            self._log.warning(
+                "can_send_failed",
+                channel=self._settings.channel,
+                error=reason,
+                streak=self._send_streak,
+                failures_since_last_log=self._send_summary_count,
+            )
+            self._send_summary_at = now
+            self._send_summary_count = 0
+        return False
