@@ -21,8 +21,9 @@ Construction (``Path.from_enu``):
    reject cusps (see below).
 2. ``smoothing_length > 0`` (recorded or drawn paths): resample the input polyline linearly to
    the spacing, then fit local polynomials (Savitzky-Golay, ``scipy.signal.savgol_filter``,
-   window = smoothing_length) to x(u) and y(u): position and x', y' from cubic fits, x'', y''
-   from quadratic fits (same in the interior, less noisy at the ends). Then
+   window = smoothing_length) to x(u) and y(u): x', y' from cubic fits, x'', y'' from
+   quadratic fits (same in the interior, less noisy at the ends), positions from integrating
+   x', y' (so that chords and headings agree; anchored on the cubic position fit). Then
    psi = atan2(y', x'), c = (x' y'' - y' x'') / (x'^2 + y'^2)^1.5 (independent of how u is
    parametrised), dc/ds = (dc/du) / |r'(u)| with dc/du from a local linear fit of c over the
    same window. A raw finite difference of GNSS-rate data amplifies the noise by 1/spacing^2 and is
@@ -52,15 +53,22 @@ with s clamped to 0/length and the signed distance to the end tangent line as th
 
 Projection. ``Path.nearest`` is a stateless global search: a KD tree (``scipy.spatial.cKDTree``,
 built once) gives the vertices within ``max_distance``; the local distance minima on their
-segments are candidates, and the winner minimises ``d + 4 max_distance (1 - cos theta~)`` when
-a heading is given (plain d otherwise). Disagreeing by 90 degrees costs more than any distance
-difference inside the search radius, so at a figure-eight crossing, or next to a parallel pass
-driven the other way, the branch being driven wins. ``PathTracker`` follows a moving point: from
+segments are candidates, and the winner minimises ``d + max_distance (1 - cos theta~)`` when
+a heading is given (plain d otherwise). Disagreeing by 90 degrees costs as much as the whole
+search radius and driving the wrong way twice that, so next to a parallel pass driven the other
+way, or at a figure-eight crossing, the branch being driven wins whenever its theta~ is below
+90 degrees. ``PathTracker`` follows a moving point: from
 the previous match it walks segment by segment down the distance to the nearest local minimum,
 never beyond s_prev +/- (search_margin + distance moved since the previous query), which is
-amortised O(1) per step and cannot jump to another pass. It falls back to ``nearest`` (with
-``relocalised=True``) when there is no previous match, when the walk leaves its window, or when
-the local result is farther than ``capture_distance``.
+amortised O(1) per step and cannot jump to another pass. If the walk would leave that window,
+or ends with c y > 0.5 (the point more than halfway to the centre of curvature, as when an
+offset point crosses the middle of a tight U-turn: there the nearest point swings round the
+turn with every centimetre of noise), the window's segments are searched with the same
+heading-weighted cost as ``nearest`` instead, so s never moves by more than the window and
+follows the direction being driven. Elsewhere the heading never moves the foot point: a vehicle
+facing the wrong way still gets its perpendicular projection.
+It falls back to ``nearest`` (with ``relocalised=True``) only when there is no previous match
+or the local result is farther than ``capture_distance``.
 
 File formats (``load_path``)
 ----------------------------
@@ -118,6 +126,7 @@ from typing import Any, Final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.integrate import cumulative_trapezoid
 from scipy.signal import savgol_filter
 from scipy.spatial import cKDTree
 
@@ -154,8 +163,11 @@ _ORDER_ACC: Final = 2
 # dc/du: local linear fit of c (same as quadratic in the interior, less noisy at the ends).
 _ORDER_RATE: Final = 1
 _MIN_WINDOW: Final = 5
+# Beyond this c y (the point more than halfway to the centre of curvature) the nearest point
+# swings round the turn with every centimetre of noise: the tracker then uses the heading.
+_ILL_POSED: Final = 0.5
 # Heading-disagreement weight in nearest(), in units of max_distance.
-_HEADING_WEIGHT: Final = 4.0
+_HEADING_WEIGHT: Final = 1.0
 
 # Columns of the per-segment table (one row per segment i, from vertex i to vertex i + 1).
 _MX, _MY, _CX, _CY, _HALF, _K, _COSH, _LAM = range(8)
@@ -436,10 +448,17 @@ def _smooth(
         out: FloatArray = savgol_filter(a, window, order, deriv=deriv, delta=h, mode="interp")
         return out
 
-    x0 = fit(xs, _ORDER_POS, 0)
-    y0 = fit(ys, _ORDER_POS, 0)
     x1 = fit(xs, _ORDER_POS, 1)
     y1 = fit(ys, _ORDER_POS, 1)
+    # Positions: the integral of the fitted slope, anchored (least squares) on the fitted
+    # positions. In the interior the cumulative sum of a derivative filter is exactly a
+    # (tapered) smoothing filter plus a constant, so this does not drift, and unlike the
+    # fitted positions themselves (whose rectangular window leaves ~0.01 rad of sample-to-sample
+    # chord jitter) its chords agree with the fitted heading to ~1e-5 rad.
+    x0 = cumulative_trapezoid(x1, dx=h, initial=0.0)
+    y0 = cumulative_trapezoid(y1, dx=h, initial=0.0)
+    x0 += np.mean(fit(xs, _ORDER_POS, 0) - x0)
+    y0 += np.mean(fit(ys, _ORDER_POS, 0) - y0)
     x2 = fit(xs, _ORDER_ACC, 2)
     y2 = fit(ys, _ORDER_ACC, 2)
     speed = np.hypot(x1, y1)
@@ -850,6 +869,45 @@ class Path:
                 return _VERTEX, max(i, j), 0.0, 0.0
             i = j
 
+    def _window(
+        self,
+        qx: float,
+        qy: float,
+        s_lo: float,
+        s_hi: float,
+        heading: float | None,
+        weight: float,
+    ) -> tuple[int, int, float, float]:
+        """Best point of the segments overlapping [s_lo, s_hi] (vectorised): closest, or with
+        a heading the lowest d + weight (1 - cos theta~). Used when the walk would leave its
+        window or ends more than halfway to the centre of curvature, where the nearest point
+        is ill-defined."""
+        lo = int(np.searchsorted(self._s, s_lo, side="right")) - 1
+        hi = int(np.searchsorted(self._s, s_hi, side="left"))
+        lo = min(max(lo, 0), self._nseg - 1)
+        hi = min(max(hi, lo + 1), self._nseg)
+        rows = self._tab[lo:hi]
+        flag, t, lat = _foot_vec(rows, qx, qy)
+        ex = rows[:, _MX] - rows[:, _HALF] * rows[:, _CX]
+        ey = rows[:, _MY] - rows[:, _HALF] * rows[:, _CY]
+        d_start = np.hypot(qx - ex, qy - ey)
+        d_end = np.hypot(qx - (2.0 * rows[:, _MX] - ex), qy - (2.0 * rows[:, _MY] - ey))
+        dist = np.where(flag == 0, np.abs(lat), np.where(flag < 0, d_start, d_end))
+        if heading is not None:
+            frac = np.clip(t / rows[:, _LAM], 0.0, 1.0)
+            psi = rows[:, _PSI0] + frac * rows[:, _DPSI]
+            dist = dist + weight * (1.0 - np.cos(heading - psi))
+        j = int(np.argmin(dist))
+        seg = lo + j
+        if flag[j] == 0:
+            return _INTERIOR, seg, float(t[j]), float(lat[j])
+        vertex = seg if flag[j] < 0 else seg + 1
+        if vertex == 0:
+            return _START, 0, 0.0, 0.0
+        if vertex == self._nseg:
+            return _END, self._nseg - 1, 0.0, 0.0
+        return _VERTEX, vertex, 0.0, 0.0
+
     def _resolve(
         self, kind: int, seg: int, t: float, lat: float, qx: float, qy: float
     ) -> tuple[float, float, float, MatchStatus, float, float, float, int]:
@@ -1072,11 +1130,15 @@ class PathTracker:
         match: PathMatch | None = None
         if last is not None:
             reach = self._margin + math.hypot(qx - self._qx, qy - self._qy)
-            found = path._descend(last.index, qx, qy, last.s - reach, last.s + reach)
-            if found is not None:
+            s_lo = last.s - reach
+            s_hi = last.s + reach
+            found = path._descend(last.index, qx, qy, s_lo, s_hi)
+            res = None if found is None else path._resolve(*found, qx, qy)
+            if res is None or res[5] * res[2] > _ILL_POSED:
+                found = path._window(qx, qy, s_lo, s_hi, hd, self._capture)
                 res = path._resolve(*found, qx, qy)
-                if res[0] <= self._capture:
-                    match = path._match(res, hd, False)
+            if res[0] <= self._capture:
+                match = path._match(res, hd, False)
         if match is None:
             best = path._nearest(qx, qy, hd, self._capture)
             match = None if best is None else path._match(best, hd, True)
