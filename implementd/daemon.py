@@ -38,6 +38,7 @@ from implementd.io.serial_gnss import GnssSerialSource, SerialSettings
 from implementd.nmea import NmeaReceiver
 from implementd.path import Path, load_path
 from implementd.runtime import ControlCore, TickOutput
+from implementd.supervisor import Mode
 
 _LATENESS_WINDOW = 4096
 
@@ -239,11 +240,12 @@ class Daemon:
                     self.can.send(status)
             self.stats.record(max(0.0, lateness), loop.time() - deadline)
             for transition in output.decision.transitions:
-                self.log.warning(
+                log = self.log.warning if transition.to_mode is Mode.FAULT else self.log.info
+                log(
                     "mode_transition",
                     from_mode=transition.from_mode.value,
                     to_mode=transition.to_mode.value,
-                    event=transition.event.value,
+                    trigger=transition.event.value,
                     reason=transition.reason,
                     faults=sorted(fault.value for fault in transition.faults),
                 )

@@ -1,0 +1,238 @@
+"""The live demo: the daemon and the live vehicle simulator in one process, over real I/O.
+
+The daemon opens the simulator's pseudo-terminal as its GNSS serial port and both share a
+python-can bus (``virtual``: in-process, the default here; ``socketcan`` on a vcan or real
+interface, where they can also run as separate processes). The scenario's path is written as a
+path CSV with its datum, and the daemon loads it through its ordinary configuration, exactly
+as on the robot. The demo waits for READY, engages, drives to the end of the path and reports
+the true implement error beside the offline simulator's for the same scenario.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path as FilePath
+
+import structlog
+
+from implementd.config import DaemonConfig, load_config
+from implementd.daemon import Daemon
+from implementd.geodesy import Datum
+from implementd.path import Path
+from implementd.sim.live import LiveReport, LiveSettings, LiveVehicle
+from implementd.sim.offline import ErrorStats, RunResult, error_stats, simulate, tool_errors
+from implementd.sim.scenario import Run, Scenario
+from implementd.supervisor import Mode
+
+DEFAULT_DATUM = Datum(45.7597, 3.1106, 400.0)
+REPO_ROOT = FilePath(__file__).resolve().parents[2]
+
+
+def write_path_csv(path: Path, file: FilePath, datum: Datum) -> None:
+    """The path's resampled points as a local-ENU path CSV (``x,y`` with a datum line)."""
+    lines = [
+        f"# datum: {datum.latitude_deg:.9f}, {datum.longitude_deg:.9f}, {datum.height_m:.3f}",
+        f"# {path.name or 'path'}: written by implementd for the live simulator",
+        "x,y",
+    ]
+    lines += [f"{x:.7f},{y:.7f}" for x, y in zip(path.x, path.y, strict=True)]
+    file.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def write_daemon_config(
+    file: FilePath,
+    *,
+    serial_link: FilePath,
+    can_interface: str,
+    can_channel: str,
+    path_file: FilePath,
+    scenario: Scenario,
+    run: Run,
+    control_rate: float,
+    extra: str = "",
+) -> None:
+    """A daemon configuration matching the scenario's vehicle and the run's law and implement."""
+    vehicle = scenario.vehicle
+    antenna = scenario.sensors.antenna
+    gains = scenario.gains
+    file.write_text(
+        f"""# written by implementd's live demo
+[gnss]
+port = "{serial_link}"
+rate = {scenario.sensors.gnss_rate}
+receiver_latency = 0.0
+
+[can]
+interface = "{can_interface}"
+channel = "{can_channel}"
+dbc = "{REPO_ROOT / "dbc" / "implementd.dbc"}"
+
+[vehicle]
+wheelbase = {vehicle.wheelbase}
+max_steering_deg = {math.degrees(vehicle.max_steering_angle)}
+max_steering_rate_deg_s = {math.degrees(vehicle.max_steering_rate)}
+antenna = [{antenna.x}, {antenna.y}, {antenna.z}]
+
+[control]
+rate = {control_rate}
+law = "{run.law.value}"
+k_y = {gains.backstepping.k_y}
+k_theta = {gains.backstepping.k_theta}
+kp = {gains.classical.kp}
+kd = {gains.classical.kd}
+tool_error = "{scenario.tool_error}"
+
+[implement]
+ts = {run.implement.ts}
+ty = {run.implement.ty}
+name = "{run.implement.name}"
+
+[path]
+file = "{path_file}"
+spacing = {scenario.path.spacing}
+smoothing_length = 0.0
+capture_distance = 5.0
+
+[supervisor]
+fix_debounce = 0.5
+capture_distance = 2.0
+max_tool_error = 1.0
+{extra}
+""",
+        encoding="utf-8",
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class DemoResult:
+    live: LiveReport
+    offline: RunResult
+    live_stats: ErrorStats
+    offline_stats: ErrorStats
+    engaged_after: float | None
+    daemon_stats: dict[str, float | int]
+    faults_seen: tuple[str, ...]
+
+
+@dataclass(slots=True)
+class LiveSession:
+    """A daemon and a live vehicle wired together in ``workdir``; used by the demo and tests."""
+
+    scenario: Scenario
+    run: Run
+    config: DaemonConfig
+    daemon: Daemon
+    vehicle: LiveVehicle
+
+    @classmethod
+    def create(
+        cls,
+        scenario: Scenario,
+        run: Run,
+        workdir: FilePath,
+        *,
+        speed: float | None = None,
+        can_interface: str = "virtual",
+        can_channel: str | None = None,
+        control_rate: float | None = None,
+        config_extra: str = "",
+    ) -> LiveSession:
+        workdir.mkdir(parents=True, exist_ok=True)
+        channel = can_channel or f"implementd-demo-{id(workdir):x}"
+        datum = scenario.path.datum or DEFAULT_DATUM
+        path_file = workdir / "path.csv"
+        write_path_csv(scenario.path, path_file, datum)
+        serial_link = workdir / "gnss-tty"
+        config_file = workdir / "implementd.toml"
+        write_daemon_config(
+            config_file,
+            serial_link=serial_link,
+            can_interface=can_interface,
+            can_channel=channel,
+            path_file=path_file,
+            scenario=scenario,
+            run=run,
+            control_rate=control_rate or scenario.control_rate,
+            extra=config_extra,
+        )
+        config = load_config(config_file)
+        daemon = Daemon(config)
+        vehicle = LiveVehicle(
+            scenario,
+            run,
+            LiveSettings(
+                serial_link=serial_link,
+                can_interface=can_interface,
+                can_channel=channel,
+                datum=datum,
+                speed=speed,
+            ),
+        )
+        return cls(scenario, run, config, daemon, vehicle)
+
+    async def wait_for_mode(self, mode: Mode, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.daemon.core.mode is mode:
+                return True
+            await asyncio.sleep(0.02)
+        return False
+
+
+async def run_demo(
+    scenario: Scenario,
+    run: Run,
+    workdir: FilePath,
+    *,
+    speed: float,
+    progress: Callable[[str], None] | None = None,
+    timeout: float = 600.0,
+) -> DemoResult:
+    """Drive ``run`` through ``scenario`` live and compare with the offline simulation."""
+    session = LiveSession.create(scenario, run, workdir, speed=speed)
+    faults: set[str] = set()
+    session.daemon.on_tick(lambda out: faults.update(f.value for f in out.decision.faults))
+    vehicle_task = asyncio.create_task(session.vehicle.run(duration=timeout))
+    await session.vehicle.wait_ready()
+    daemon_task = asyncio.create_task(session.daemon.run())
+    started = time.monotonic()
+    engaged_after: float | None = None
+    try:
+        if await session.wait_for_mode(Mode.READY, 15.0):
+            reply = session.daemon.engage()
+            if reply["accepted"]:
+                engaged_after = time.monotonic() - started
+                faults.clear()
+                if progress is not None:
+                    progress(f"engaged {engaged_after:.1f} s after start; driving")
+        elif progress is not None:
+            progress(f"daemon never became READY: {session.daemon.core.last_output}")
+        live = await vehicle_task
+    finally:
+        session.daemon.stop()
+        await daemon_task
+    offline_scenario = replace(scenario, speed=speed)
+    offline = simulate(offline_scenario, run)
+    live_errors = [row.tool_err for row in live.rows if row.tool_err is not None]
+    import numpy as np
+
+    return DemoResult(
+        live=live,
+        offline=offline,
+        live_stats=error_stats(np.asarray(live_errors)),
+        offline_stats=error_stats(tool_errors(offline)),
+        engaged_after=engaged_after,
+        daemon_stats=session.daemon.stats.summary(),
+        faults_seen=tuple(sorted(faults)),
+    )
+
+
+def structlog_quiet() -> None:
+    """Keep the demo's own output readable: daemon logs at warning and above only."""
+    import logging
+
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
