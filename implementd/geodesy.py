@@ -32,6 +32,7 @@ from implementd.errors import PathError
 __all__ = [
     "Datum",
     "enu_to_geodetic",
+    "enu_to_geodetic_array",
     "geodetic_to_enu",
     "geodetic_to_enu_array",
 ]
@@ -122,6 +123,30 @@ def geodetic_to_enu_array(
         np.asarray(east, dtype=np.float64),
         np.asarray(north, dtype=np.float64),
         np.asarray(up, dtype=np.float64),
+    )
+
+
+def enu_to_geodetic_array(
+    east: ArrayLike, north: ArrayLike, up: ArrayLike, datum: Datum
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Vectorised :func:`enu_to_geodetic`: (lat_deg, lon_deg, height_m) arrays."""
+    try:
+        e, n, u = np.broadcast_arrays(
+            np.asarray(east, dtype=np.float64),
+            np.asarray(north, dtype=np.float64),
+            np.asarray(up, dtype=np.float64),
+        )
+    except (TypeError, ValueError) as err:
+        raise PathError(f"ENU arrays must be numeric and broadcastable: {err}") from err
+    if not (np.isfinite(e).all() and np.isfinite(n).all() and np.isfinite(u).all()):
+        raise PathError("ENU coordinates must be finite")
+    lat, lon, height = pymap3d.enu2geodetic(
+        e, n, u, datum.latitude_deg, datum.longitude_deg, datum.height_m
+    )
+    return (
+        np.asarray(lat, dtype=np.float64),
+        np.asarray(lon, dtype=np.float64),
+        np.asarray(height, dtype=np.float64),
     )
 
 

@@ -32,7 +32,10 @@ Construction (``Path.from_enu``):
    every 7.5 cm), so the smoothed curve is re-parametrised by its own arc length and
    resampled uniformly again: s is arc length of the path that is actually stored.
    Turns much tighter than the smoothing length get cut: choose smoothing_length below about
-   twice the tightest turn radius.
+   twice the tightest turn radius. A sharp corner between two straights (a hand-drawn
+   polyline) becomes a turn confined to about one smoothing length, but a tight one: a 90
+   degree corner at 4 m reaches |c| = 1.3 1/m. Check ``max_abs_curvature`` against the
+   vehicle, or draw the turn.
    ``smoothing_length = 0`` (analytic paths): the points are taken as exact samples of a
    smooth curve; the tangent at each input point is that of the circle through it and its two
    neighbours, the curve between points is the corresponding arc, and dc/ds is the gradient of
@@ -134,6 +137,7 @@ from implementd.angles import wrap_angle
 from implementd.errors import PathError
 from implementd.geodesy import (
     Datum,
+    enu_to_geodetic_array,
     geodetic_to_enu,
     geodetic_to_enu_array,
 )
@@ -718,6 +722,22 @@ class Path:
             f" extend={self._extend})"
         )
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Rebuilt from its vertices (the KD tree and tables are derived data).
+        return (
+            _rebuild,
+            (
+                self._x,
+                self._y,
+                self._psi,
+                self.curvature,
+                self.curvature_rate,
+                self._datum,
+                self._extend,
+                self._name,
+            ),
+        )
+
     def __setattr__(self, name: str, value: object) -> None:
         if hasattr(self, "_tree"):
             raise AttributeError(f"Path is immutable (cannot set {name!r})")
@@ -1030,25 +1050,18 @@ class Path:
                 best, best_cost = cand, cost
         return best
 
-    def nearest_segment_match(self, x: float, y: float) -> PathMatch:
-        """Projection onto the closest point of the whole path, however far (brute force,
-        O(n): for tests and offline analysis, not for the control loop)."""
-        qx, qy, _ = _check_query(x, y, None)
-        flag, t, lat = _foot_vec(self._tab, qx, qy)
-        dist = np.where(
-            flag == 0,
-            np.abs(lat),
-            np.inf,
-        )
-        dv = np.hypot(self._x - qx, self._y - qy)
-        j_seg = int(np.argmin(dist))
-        j_v = int(np.argmin(dv))
-        if dist[j_seg] <= dv[j_v]:
-            res = self._resolve(_INTERIOR, j_seg, float(t[j_seg]), float(lat[j_seg]), qx, qy)
-        else:
-            kind = _START if j_v == 0 else (_END if j_v == self._nseg else _VERTEX)
-            res = self._resolve(kind, j_v, 0.0, 0.0, qx, qy)
-        return self._match(res, None, True)
+
+def _rebuild(
+    x: FloatArray,
+    y: FloatArray,
+    psi: FloatArray,
+    curvature: FloatArray,
+    rate: FloatArray,
+    datum: Datum | None,
+    extend: bool,
+    name: str,
+) -> Path:
+    return Path(x, y, psi, curvature, rate, datum=datum, extend=extend, name=name)
 
 
 def _foot_vec(
@@ -1212,16 +1225,7 @@ def _reframe_enu(points: FloatArray, src: Datum, dst: Datum) -> FloatArray:
     """Re-express points of src's tangent plane (up = 0) in dst's ENU frame."""
     if src == dst:
         return points
-    import pymap3d  # only needed here; geodesy.py owns the rest
-
-    lat, lon, h = pymap3d.enu2geodetic(
-        points[:, 0],
-        points[:, 1],
-        np.zeros(len(points)),
-        src.latitude_deg,
-        src.longitude_deg,
-        src.height_m,
-    )
+    lat, lon, h = enu_to_geodetic_array(points[:, 0], points[:, 1], 0.0, src)
     east, north, _ = geodetic_to_enu_array(lat, lon, h, dst)
     return np.column_stack((east, north))
 

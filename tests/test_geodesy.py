@@ -12,7 +12,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from implementd.errors import ImplementdError, PathError
-from implementd.geodesy import Datum, enu_to_geodetic, geodetic_to_enu, geodetic_to_enu_array
+from implementd.geodesy import (
+    Datum,
+    enu_to_geodetic,
+    enu_to_geodetic_array,
+    geodetic_to_enu,
+    geodetic_to_enu_array,
+)
 
 # WGS84 defining constants (independent of the code under test).
 A_WGS84 = 6378137.0
@@ -135,3 +141,14 @@ def test_datum_equality_hash_pickle_ignore_cache() -> None:
     assert geodetic_to_enu(45.001, 3.0, 100.0, c) == geodetic_to_enu(45.001, 3.0, 100.0, a)
     with pytest.raises(AttributeError):
         a.latitude_deg = 1.0  # type: ignore[misc]
+
+
+def test_enu_to_geodetic_array_matches_scalar() -> None:
+    d = Datum(-12.0, 130.0, 50.0)
+    east = np.array([0.0, 100.0, -2500.0])
+    north = np.array([0.0, -40.0, 8000.0])
+    lat, lon, h = enu_to_geodetic_array(east, north, 0.0, d)
+    for i in range(3):
+        assert (lat[i], lon[i], h[i]) == pytest.approx(enu_to_geodetic(east[i], north[i], 0.0, d))
+    with pytest.raises(PathError, match="finite"):
+        enu_to_geodetic_array([0.0, math.nan], [0.0, 0.0], 0.0, d)

@@ -766,3 +766,17 @@ def test_bad_files_name_the_file_and_the_place(
 def test_missing_file() -> None:
     with pytest.raises(PathError, match="cannot read"):
         load_path(DATA / "does_not_exist.csv")
+
+
+def test_path_pickles_and_copies() -> None:
+    import copy
+    import pickle
+
+    path = load_path(DATA / "paper_track.csv")
+    for clone in (pickle.loads(pickle.dumps(path)), copy.deepcopy(path)):
+        assert clone.datum == path.datum
+        assert clone.name == path.name
+        assert np.array_equal(clone.s, path.s)
+        assert clone.nearest(30.0, 5.0, max_distance=10.0) == path.nearest(
+            30.0, 5.0, max_distance=10.0
+        )
