@@ -26,8 +26,9 @@ Construction (``Path.from_enu``):
    x', y' (so that chords and headings agree; anchored on the cubic position fit). Then
    psi = atan2(y', x'), c = (x' y'' - y' x'') / (x'^2 + y'^2)^1.5 (independent of how u is
    parametrised), dc/ds = (dc/du) / |r'(u)| with dc/du from a local linear fit of c over the
-   same window. A raw finite difference of GNSS-rate data amplifies the noise by 1/spacing^2 and is
-   useless for curvature (tests/test_path.py measures both).
+   same window. Measured on a 10 m circle recorded every 7.5 cm with 2 cm of noise: curvature
+   RMS error 0.006 1/m (max 0.018, at the ends); a raw finite difference of the same data is
+   off by 1.3 1/m RMS, because it amplifies the noise by 1/spacing^2 (tests/test_path.py).
    Noise makes a raw polyline longer than the curve it samples (about +7 % for 2 cm of noise
    every 7.5 cm), so the smoothed curve is re-parametrised by its own arc length and
    resampled uniformly again: s is arc length of the path that is actually stored.
@@ -60,18 +61,23 @@ segments are candidates, and the winner minimises ``d + max_distance (1 - cos th
 a heading is given (plain d otherwise). Disagreeing by 90 degrees costs as much as the whole
 search radius and driving the wrong way twice that, so next to a parallel pass driven the other
 way, or at a figure-eight crossing, the branch being driven wins whenever its theta~ is below
-90 degrees. ``PathTracker`` follows a moving point: from
-the previous match it walks segment by segment down the distance to the nearest local minimum,
-never beyond s_prev +/- (search_margin + distance moved since the previous query), which is
-amortised O(1) per step and cannot jump to another pass. If the walk would leave that window,
-or ends with c y > 0.5 (the point more than halfway to the centre of curvature, as when an
-offset point crosses the middle of a tight U-turn: there the nearest point swings round the
-turn with every centimetre of noise), the window's segments are searched with the same
-heading-weighted cost as ``nearest`` instead, so s never moves by more than the window and
-follows the direction being driven. Elsewhere the heading never moves the foot point: a vehicle
-facing the wrong way still gets its perpendicular projection.
-It falls back to ``nearest`` (with ``relocalised=True``) only when there is no previous match
-or the local result is farther than ``capture_distance``.
+90 degrees.
+
+``PathTracker`` follows a moving point: from the previous match it walks segment by segment
+down the distance to the nearest local minimum, never beyond s_prev +/- (search_margin +
+distance moved since the previous query), which is amortised O(1) per step (about 5 us on a
+10^6-point path, scripts/bench_projection.py) and cannot jump to another pass. If the walk
+would leave that window, or ends with c y > 0.5 (the point more than halfway to the centre of
+curvature, as when an offset point crosses the middle of a tight U-turn: there the nearest
+point swings round the turn with every centimetre of noise), the window's segments are
+searched with the same heading-weighted cost as ``nearest`` instead, so s never moves by more
+than the window and follows the direction being driven. Elsewhere the heading never moves
+the foot point: a vehicle facing the wrong way still gets its perpendicular projection. The
+tracker falls back to ``nearest`` (with ``relocalised=True``) only when there is no previous
+match or the local result is farther than ``capture_distance``; it returns None, and forgets
+the previous match, when nothing is within ``capture_distance``.
+
+Errors: bad input (files, points, parameters) raises :class:`~implementd.errors.PathError`.
 
 File formats (``load_path``)
 ----------------------------
