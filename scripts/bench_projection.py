@@ -6,8 +6,9 @@ field track looks like) with about N resampled points for each N, then follows i
 daemon does: one fix every 1.5 cm (50 Hz at 0.75 m/s), 0.3 m left of the path with 2 cm of
 noise, starting in the middle of the path. Prints the construction time, the per-step cost of
 PathTracker.project (median over repeats, each repeat a fresh tracker whose first, global,
-projection is not timed), the cost of a global Path.nearest, and the ratio of the largest to
-the smallest per-step cost (target: <= 1.5, i.e. independent of path size).
+projection is not timed; sizes interleaved within a repeat), the cost of a global
+Path.nearest (relocalisation), and the ratio of the largest to the smallest per-step cost
+(target: <= 1.5, i.e. independent of path size).
 """
 
 from __future__ import annotations
@@ -53,37 +54,32 @@ def follow_points(
     return out
 
 
-def bench(n_points: int, args: argparse.Namespace) -> dict[str, float]:
+def build(n_points: int, args: argparse.Namespace) -> tuple[Path, float]:
     raw = meander(n_points, args.spacing)
     t0 = time.perf_counter()
     path = Path.from_enu(raw, spacing=args.spacing, smoothing_length=args.smoothing)
-    construct = time.perf_counter() - t0
-    points = follow_points(path, args.steps, args.step, seed=n_points)
-    per_step = []
-    for _ in range(args.repeats):
-        tracker = PathTracker(path)
-        first = points[0]
-        tracker.project(*first)
-        project = tracker.project
-        t0 = time.perf_counter()
-        for x, y, h in points[1:]:
-            project(x, y, h)
-        per_step.append((time.perf_counter() - t0) / args.steps)
-        if tracker.last is None or tracker.last.relocalised:
-            raise RuntimeError("the tracker lost the path during the benchmark")
+    return path, time.perf_counter() - t0
+
+
+def time_tracking(path: Path, points: list[tuple[float, float, float]]) -> float:
+    """Seconds per step for one fresh tracker (its first, global, projection not timed)."""
+    tracker = PathTracker(path)
+    tracker.project(*points[0])
+    project = tracker.project
     t0 = time.perf_counter()
-    n_near = 200
-    for x, y, h in points[:n_near]:
+    for x, y, h in points[1:]:
+        project(x, y, h)
+    elapsed = time.perf_counter() - t0
+    if tracker.last is None or tracker.last.relocalised:
+        raise RuntimeError("the tracker lost the path during the benchmark")
+    return elapsed / (len(points) - 1)
+
+
+def time_nearest(path: Path, points: list[tuple[float, float, float]], n: int = 200) -> float:
+    t0 = time.perf_counter()
+    for x, y, h in points[:n]:
         path.nearest(x, y, h, max_distance=5.0)
-    nearest = (time.perf_counter() - t0) / n_near
-    return {
-        "points": float(len(path.s)),
-        "length_km": path.length / 1000.0,
-        "construct_s": construct,
-        "project_us": 1e6 * statistics.median(per_step),
-        "project_min_us": 1e6 * min(per_step),
-        "nearest_us": 1e6 * nearest,
-    }
+    return (time.perf_counter() - t0) / n
 
 
 def main() -> int:
@@ -91,14 +87,33 @@ def main() -> int:
     parser.add_argument(
         "--sizes", type=float, nargs="+", default=[1e3, 1e5, 1e6], help="resampled points"
     )
-    parser.add_argument("--steps", type=int, default=5000, help="tracked fixes per repeat")
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--steps", type=int, default=2000, help="tracked fixes per repeat")
+    parser.add_argument("--repeats", type=int, default=21)
     parser.add_argument("--step", type=float, default=0.015, help="m between fixes")
     parser.add_argument("--spacing", type=float, default=0.1)
     parser.add_argument("--smoothing", type=float, default=4.0)
     args = parser.parse_args()
 
-    rows = [bench(int(n), args) for n in args.sizes]
+    built = [build(int(n), args) for n in args.sizes]
+    points = [follow_points(p, args.steps, args.step, seed=k) for k, (p, _) in enumerate(built)]
+    # Sizes are interleaved within each repeat so that load from other processes hits them
+    # alike; the median over repeats is reported.
+    per_step: list[list[float]] = [[] for _ in built]
+    for _ in range(args.repeats):
+        for k, (path, _) in enumerate(built):
+            per_step[k].append(time_tracking(path, points[k]))
+    rows = []
+    for k, (path, construct) in enumerate(built):
+        rows.append(
+            {
+                "points": float(len(path.s)),
+                "length_km": path.length / 1000.0,
+                "construct_s": construct,
+                "project_us": 1e6 * statistics.median(per_step[k]),
+                "project_min_us": 1e6 * min(per_step[k]),
+                "nearest_us": 1e6 * time_nearest(path, points[k]),
+            }
+        )
     print(
         f"{'points':>10} {'length':>9} {'construct':>10} {'project':>12} {'(min)':>8}"
         f" {'nearest':>10}"
