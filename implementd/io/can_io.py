@@ -70,7 +70,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Final, TypedDict
+from typing import Any, Final, TypedDict
 
 import can
 import structlog
@@ -123,10 +123,12 @@ class CanSettings:
     reopen_max: float = 2.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.interface, str) or self.interface not in can.VALID_INTERFACES:
+        # BACKENDS (not the frozen VALID_INTERFACES) also lists interfaces registered later.
+        backends = can.interfaces.BACKENDS
+        if not isinstance(self.interface, str) or self.interface not in backends:
             raise ConfigError(
                 f"{_KEY}.interface",
-                f"must be one of python-can's interfaces {sorted(can.VALID_INTERFACES)}, "
+                f"must be one of python-can's interfaces {sorted(backends)}, "
                 f"got {self.interface!r}",
             )
         if not isinstance(self.channel, str) or not self.channel.strip():
@@ -276,7 +278,7 @@ class CanLink:
         self._failed = False
         self._opened_at: float | None = None
         self._last_frame_at: float | None = None
-        self._stale_reported = False
+        self._stale_reported = True  # a new link is stale; no warning for that
         # counters
         self._frames_received = 0
         self._frames_accepted = 0
@@ -355,7 +357,7 @@ class CanLink:
                     reason=self._stale_reason(now),
                     last_frame_at=self._last_frame_at,
                 )
-            else:
+            elif self._last_frame_at is not None:  # not the silent grace after an open
                 self._log.info("can_inputs_resumed", channel=self._settings.channel)
         return stale
 
@@ -499,7 +501,7 @@ class CanLink:
 
     def _create_bus_blocking(self, attempt: _OpenAttempt) -> can.BusABC:
         settings = self._settings
-        extra: dict[str, bool] = {}
+        extra: dict[str, Any] = {}
         if settings.interface == "socketcan":
             extra["ignore_rx_error_frames"] = False  # keep CAN_RAW_ERR_FILTER = all classes
         bus = can.Bus(
