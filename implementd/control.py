@@ -1,0 +1,922 @@
+"""Operator requests on the control socket (sans-IO): one JSON line in, one JSON line out.
+
+Theory of operation
+-------------------
+:class:`ControlHandler` turns one request line into one reply line against a live
+:class:`~implementd.runtime.ControlCore`. It never raises, whatever the bytes. It runs on the
+daemon's event loop *between* control ticks, so a change it makes is seen whole by the next
+tick: law, gains and implement geometry are validated first (types, ranges, H5 against the loaded
+path's largest |c|), then one new frozen :class:`~implementd.controller.ControlSettings` is built
+and installed with a single ``core.apply_settings`` call. A rejected change leaves the settings
+exactly as they were, and the reply says why. Accepted law/gains/geometry changes are saved
+through the :class:`~implementd.state.StateStore` so that they survive a restart.
+
+Wire protocol (the reference for robot makers)
+----------------------------------------------
+Transport: a Unix stream socket (default ``/run/implementd/control.sock``, mode 0660: the
+daemon's group may steer). Each request is one UTF-8 JSON object on one line ending in ``\\n``
+(a trailing ``\\r`` is tolerated, blank lines are ignored); each request gets exactly one reply
+line, in order. A line longer than 64 KiB gets a ``line_too_long`` reply and the connection is
+closed; a client silent for longer than the idle timeout (30 s by default) gets ``idle_timeout``
+and is closed. NaN/Infinity literals and duplicate keys are not accepted; unknown fields are an
+error (a typo must not be ignored).
+
+Request: ``{"id": <int | string | null, optional, echoed>, "cmd": "<command>", ...fields}``.
+
+Reply, success: ``{"id": ..., "ok": true, "cmd": "<command>", ...result fields}``.
+Reply, failure: ``{"id": ..., "ok": false, "cmd": "<command or null>",
+"error": {"code": "<code>", "message": "<one line for people>", "details": {...optional}}}``.
+
+Units: lengths in metres (``y``, ``y_t``, ``ts``, ``ty``, ``s``, ``length``), curvature in 1/m,
+gains ``k_y``, ``k_theta``, ``kd`` in 1/m and ``kp`` in 1/m^2; angles are in degrees and say so
+(``theta_deg``, ``angle_deg``). Signs follow conventions.md: y > 0 when the rear axle O is left
+of the path, theta~ = psi - psi_p, steering angle > 0 to the left, Ts > 0 ahead of O, Ty > 0 left
+of O. A value that is not known (no tick yet, no fix, no path) is ``null``, never NaN.
+
+Commands:
+
+``status``
+    ``{"cmd": "status"}`` -> ``mode`` (standby | ready | engaged | fault), ``faults`` (list of
+    ``{"name", "description"}``), ``law_reason``, ``fix_quality`` (GGA quality or null),
+    ``deviation`` ``{"y", "theta_deg", "y_t", "s", "c", "path_status"}``, ``command``
+    ``{"angle_deg", "enabled", "kind" (law | hold | disabled), "law_angle_deg",
+    "measured_angle_deg", "saturated", "cannot_command"}``, ``law``, ``gains``
+    ``{"k_y", "k_theta", "kp", "kd"}``, ``geometry`` ``{"name", "description", "ts", "ty",
+    "reach"}``, ``tool_error_source`` (formula | exact), ``path`` (null or ``{"name",
+    "length", "s", "max_abs_curvature", "min_radius", "h5_ok"}``), ``counters`` (the core's),
+    ``requests`` (this handler's), ``tick_age`` (s since the last tick, null before the first),
+    ``state`` ``{"file", "problem"}``.
+``engage`` / ``disengage``
+    ``{"cmd": "engage"}`` -> ``mode``. Refused (``refused``) with ``details`` ``{"mode",
+    "faults", "reasons"}``. An accepted engage commands from the next tick on.
+``law``
+    ``{"cmd": "law", "law": "classical" | "desired-deviation" | "backstepping" | "line-shift"}``
+    -> ``law`` ``{"old", "new"}``, ``regulates`` ("O" or "T"), ``effect``, ``persisted``.
+``gains``
+    ``{"cmd": "gains", "k_y": 0.21, "k_theta": 0.63, "kp": 0.1323, "kd": 0.63,
+    "match_classical": false}``: at least one field; absent gains keep their value;
+    ``match_classical`` sets kp = k_theta k_y, kd = k_theta (same linearised poles as
+    backstepping) and excludes kp/kd. Ranges: k_y, k_theta in (0, 10], kp, kd in (0, 100].
+    -> ``gains`` ``{"old", "new"}``, ``settling_distance`` ``{"old", "new"}`` (m to stay within
+    5 % of a 1 m initial error, linearised, for the active law), ``persisted``.
+``geometry``
+    ``{"cmd": "geometry", "ts": -2.5, "ty": -0.5, "name": "my-weeder", "description": "..."}``
+    (name and description optional) or ``{"cmd": "geometry", "preset": "rear-weeder"}``.
+    Ts, Ty in [-20, 20] m. H5 (sqrt(Ts^2 + Ty^2) < 1/|c|, eq. cond_TsTy) must hold for the loaded
+    path (``h5_violated`` otherwise, ``details`` ``{"reach", "min_radius"}``). -> ``geometry``
+    ``{"old", "new"}``, ``h5`` ``{"ok", "reach", "min_radius", "message"}`` (null without a
+    path), ``tool_error`` (null before a deviation is known, else ``{"y", "theta_deg", "c",
+    "y_t_old", "y_t_new", "change", "limit", "effect"}``: y_T from the last tick's deviations of
+    O by eq. RelationEcart with the old and the new geometry, i.e. what the tool error jumps to
+    at the next tick), ``persisted``. While engaged, a change whose new |y_T| would exceed the
+    supervisor's ``max_tool_error`` (it would trip the tool_deviation fault and drop steering at
+    once) is refused with ``would_fault``; disengage, change, re-engage.
+``presets``
+    ``{"cmd": "presets"}`` -> ``presets`` (list of ``{"name", "description", "ts", "ty",
+    "h5_ok"}``; h5_ok null without a path) and ``active`` (the current geometry's name).
+``path``
+    ``{"cmd": "path", "file": "/absolute/path.csv"}`` (CSV, GeoJSON or AB-line TOML with a
+    datum). Refused while engaged (``not_while_engaged``); the current geometry must satisfy H5
+    on the new path. -> ``path`` (as in status). Loading runs on the daemon's loop and may take a
+    moment for a long path; nothing is commanded meanwhile since the daemon is not engaged.
+
+Error codes: ``bad_json`` (not UTF-8 JSON), ``bad_request`` (not an object, missing or
+mistyped field, unknown field, bad id), ``unknown_command``, ``out_of_range`` (a number outside
+its range or not finite), ``unknown_law``, ``unknown_preset``, ``h5_violated``, ``would_fault``,
+``refused`` (engage/disengage), ``not_while_engaged``, ``path_invalid``, ``state_error`` (not
+used for replies to changes: a failed save is reported as ``persisted: false`` with a
+``warning``), ``internal_error``; from the server: ``line_too_long``, ``idle_timeout``,
+``too_many_clients``.
+
+Example::
+
+    -> {"id": 1, "cmd": "geometry", "ts": -2.5, "ty": -0.5}
+    <- {"id": 1, "ok": true, "cmd": "geometry", "geometry": {...}, "tool_error": {...}, ...}
+    -> {"id": 2, "cmd": "geometry", "ts": 9.0, "ty": 0.0}
+    <- {"id": 2, "ok": false, "cmd": "geometry", "error": {"code": "h5_violated",
+        "message": "H5 violated for implement 'custom': sqrt(Ts^2 + Ty^2) = 9.000 m >= ..."}}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+from enum import StrEnum
+from typing import Any, Final
+
+from implementd.controller import ControlSettings
+from implementd.errors import ImplementdError
+from implementd.geometry import ImplementGeometry, check_h5, tool_lateral_local_circle
+from implementd.laws import (
+    BacksteppingGains,
+    ClassicalGains,
+    Gains,
+    LawName,
+    theoretical_settling_distance,
+)
+from implementd.path import Path
+from implementd.presets import MAX_DESCRIPTION, valid_preset_name
+from implementd.runtime import ControlCore
+from implementd.state import GAIN_RANGES, MAX_OFFSET, PersistedState, StateStore
+from implementd.supervisor import Fault, Mode
+
+__all__ = [
+    "MAX_LINE_BYTES",
+    "ControlHandler",
+    "ErrorCode",
+    "RestoreOutcome",
+    "error_line",
+]
+
+MAX_LINE_BYTES: Final = 64 * 1024
+MAX_ID_LENGTH: Final = 128
+MAX_FILE_LENGTH: Final = 4096
+_MAX_SAFE_INT: Final = 2**53
+
+
+class ErrorCode(StrEnum):
+    """Stable error codes of the wire protocol."""
+
+    BAD_JSON = "bad_json"
+    BAD_REQUEST = "bad_request"
+    UNKNOWN_COMMAND = "unknown_command"
+    OUT_OF_RANGE = "out_of_range"
+    UNKNOWN_LAW = "unknown_law"
+    UNKNOWN_PRESET = "unknown_preset"
+    H5_VIOLATED = "h5_violated"
+    WOULD_FAULT = "would_fault"
+    REFUSED = "refused"
+    NOT_WHILE_ENGAGED = "not_while_engaged"
+    PATH_INVALID = "path_invalid"
+    STATE_ERROR = "state_error"
+    INTERNAL_ERROR = "internal_error"
+    LINE_TOO_LONG = "line_too_long"
+    IDLE_TIMEOUT = "idle_timeout"
+    TOO_MANY_CLIENTS = "too_many_clients"
+
+
+class _RejectedError(ImplementdError):
+    """A request that cannot be carried out; becomes an error reply, never escapes."""
+
+    def __init__(
+        self, code: ErrorCode, message: str, details: Mapping[str, object] | None = None
+    ) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+        self.details = details
+
+
+@dataclass(frozen=True, slots=True)
+class RestoreOutcome:
+    """What :meth:`ControlHandler.restore` did at start-up, for the daemon's log."""
+
+    applied: bool
+    message: str
+
+
+# --------------------------------------------------------------------------------------------
+# Encoding
+
+
+def _clean(value: object) -> object:
+    """JSON-safe copy: non-finite floats become null (NaN never goes on the wire)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+_INTERNAL_LINE: Final = (
+    b'{"id":null,"ok":false,"cmd":null,"error":{"code":"internal_error",'
+    b'"message":"reply could not be encoded"}}\n'
+)
+
+
+def _encode(body: Mapping[str, object]) -> bytes:
+    try:
+        text = json.dumps(_clean(dict(body)), allow_nan=False, separators=(",", ":"))
+    except (TypeError, ValueError, RecursionError):
+        return _INTERNAL_LINE
+    return text.encode("ascii") + b"\n"
+
+
+def error_line(
+    code: ErrorCode,
+    message: str,
+    *,
+    request_id: object = None,
+    cmd: str | None = None,
+    details: Mapping[str, object] | None = None,
+) -> bytes:
+    """One error reply line (also used by the server for its own errors)."""
+    error: dict[str, object] = {"code": code.value, "message": message}
+    if details:
+        error["details"] = dict(details)
+    return _encode({"id": request_id, "ok": False, "cmd": cmd, "error": error})
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"{name} is not valid JSON")
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    result: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in result:
+            raise ValueError(f"duplicate key {key!r}")
+        result[key] = value
+    return result
+
+
+# --------------------------------------------------------------------------------------------
+# Request fields
+
+
+class _Fields:
+    """The fields of one request object, read strictly (type, range, no unknown keys)."""
+
+    def __init__(self, data: Mapping[str, object]) -> None:
+        self._data = data
+        self._seen: set[str] = {"id", "cmd"}
+
+    def has(self, name: str) -> bool:
+        return name in self._data
+
+    def _get(self, name: str) -> object:
+        self._seen.add(name)
+        return self._data[name]
+
+    def number(
+        self, name: str, *, low: float, high: float, low_open: bool = False, unit: str = ""
+    ) -> float:
+        if name not in self._data:
+            raise _RejectedError(ErrorCode.BAD_REQUEST, f"{name}: missing")
+        value = self._get(name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _RejectedError(
+                ErrorCode.BAD_REQUEST, f"{name}: must be a number, got {_type_name(value)}"
+            )
+        try:
+            number = float(value)
+        except OverflowError:
+            raise _RejectedError(ErrorCode.OUT_OF_RANGE, f"{name}: too large") from None
+        suffix = f" {unit}" if unit else ""
+        if not math.isfinite(number):
+            raise _RejectedError(ErrorCode.OUT_OF_RANGE, f"{name}: must be finite")
+        too_low = number <= low if low_open else number < low
+        if too_low or number > high:
+            bracket = "(" if low_open else "["
+            raise _RejectedError(
+                ErrorCode.OUT_OF_RANGE,
+                f"{name}: must be in {bracket}{low:g}, {high:g}]{suffix}, got {number:.6g}",
+            )
+        return number
+
+    def string(self, name: str, *, max_length: int) -> str:
+        if name not in self._data:
+            raise _RejectedError(ErrorCode.BAD_REQUEST, f"{name}: missing")
+        value = self._get(name)
+        if not isinstance(value, str):
+            raise _RejectedError(
+                ErrorCode.BAD_REQUEST, f"{name}: must be a string, got {_type_name(value)}"
+            )
+        if len(value) > max_length:
+            raise _RejectedError(
+                ErrorCode.BAD_REQUEST, f"{name}: longer than {max_length} characters"
+            )
+        return value
+
+    def boolean(self, name: str) -> bool:
+        value = self._get(name)
+        if not isinstance(value, bool):
+            raise _RejectedError(
+                ErrorCode.BAD_REQUEST, f"{name}: must be true or false, got {_type_name(value)}"
+            )
+        return value
+
+    def finish(self) -> None:
+        unknown = sorted(set(self._data) - self._seen)
+        if unknown:
+            shown = ", ".join(repr(k[:40]) for k in unknown[:5])
+            raise _RejectedError(ErrorCode.BAD_REQUEST, f"unknown field(s): {shown}")
+
+
+def _type_name(value: object) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "boolean"
+    if isinstance(value, int | float):
+        return "number"
+    if isinstance(value, str):
+        return "string"
+    if isinstance(value, list):
+        return "array"
+    if isinstance(value, dict):
+        return "object"
+    return type(value).__name__  # pragma: no cover - json yields only the above
+
+
+# --------------------------------------------------------------------------------------------
+# Views of the core's state
+
+
+def _deg(value: float | None) -> float | None:
+    return None if value is None else math.degrees(value)
+
+
+def _gains_view(gains: Gains) -> dict[str, float]:
+    return {
+        "k_y": gains.backstepping.k_y,
+        "k_theta": gains.backstepping.k_theta,
+        "kp": gains.classical.kp,
+        "kd": gains.classical.kd,
+    }
+
+
+def _geometry_view(geometry: ImplementGeometry) -> dict[str, object]:
+    return {
+        "name": geometry.name,
+        "description": geometry.description,
+        "ts": geometry.ts,
+        "ty": geometry.ty,
+        "reach": geometry.reach,
+    }
+
+
+def _regulates(law: LawName) -> str:
+    return "O" if law is LawName.CLASSICAL else "T"
+
+
+def _law_effect(law: LawName, implement: ImplementGeometry) -> str:
+    if law is LawName.CLASSICAL:
+        return (
+            "regulates the rear axle O onto the path: the implement stays offset "
+            f"(y_T about Ty = {implement.ty:+.3f} m on straights, more in curves)"
+        )
+    if law is LawName.LINE_SHIFT:
+        return (
+            f"shifts the line by -Ty = {-implement.ty:+.3f} m: the implement is on the path on "
+            "straights, Ts is ignored (lever-arm error in curves)"
+        )
+    return "regulates the implement point T onto the path (straights and curves)"
+
+
+def _settling(law: LawName, gains: Gains) -> float | None:
+    """Linearised 5 % settling distance (m) from a 1 m error for the active law."""
+    if law is LawName.BACKSTEPPING:
+        kp = gains.backstepping.k_theta * gains.backstepping.k_y
+        kd = gains.backstepping.k_theta
+    else:
+        kp, kd = gains.classical.kp, gains.classical.kd
+    try:
+        distance = theoretical_settling_distance(kp, kd)
+    except (ImplementdError, ArithmeticError, ValueError):
+        return None
+    return distance if math.isfinite(distance) else None
+
+
+def _fix_quality(core: ControlCore) -> int | None:
+    # ControlCore has no public accessor yet; prefer one if it appears.
+    value = getattr(core, "fix_quality", None)
+    if value is None:
+        value = getattr(core, "_fix_quality", None)
+    if isinstance(value, bool) or not isinstance(value, int):
+        return None
+    return value
+
+
+def _path_view(core: ControlCore) -> dict[str, object] | None:
+    controller = core.controller
+    if controller is None:
+        return None
+    path = controller.path
+    output = core.last_output
+    match = output.result.match if output is not None and output.result is not None else None
+    h5 = check_h5(core.settings.implement, path.max_abs_curvature)
+    return {
+        "name": path.name,
+        "length": path.length,
+        "s": match.s if match is not None else None,
+        "max_abs_curvature": path.max_abs_curvature,
+        "min_radius": h5.min_radius if math.isfinite(h5.min_radius) else None,
+        "h5_ok": h5.ok,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The handler
+
+
+class ControlHandler:
+    """Answers control requests against a live core; see the module docstring for the protocol.
+
+    ``presets`` maps names to geometries (:func:`implementd.presets.load_presets`);
+    ``state_store`` (optional) receives every accepted law/gains/geometry change;
+    ``path_loader`` turns an absolute file name into a :class:`~implementd.path.Path` (the
+    daemon binds its spacing and smoothing settings); it may raise any ImplementdError/OSError.
+    """
+
+    def __init__(
+        self,
+        core: ControlCore,
+        presets: Mapping[str, ImplementGeometry],
+        *,
+        state_store: StateStore | None,
+        path_loader: Callable[[str], Path],
+    ) -> None:
+        self.core = core
+        self.presets = presets
+        self.state_store = state_store
+        self.path_loader = path_loader
+        self.counters: Counter[str] = Counter()
+        self._state_problem: str | None = None
+        self._commands: dict[str, Callable[[_Fields, float], dict[str, object]]] = {
+            "status": self._status,
+            "engage": self._engage,
+            "disengage": self._disengage,
+            "law": self._law,
+            "gains": self._gains,
+            "geometry": self._geometry,
+            "presets": self._presets,
+            "path": self._path,
+        }
+
+    @property
+    def commands(self) -> tuple[str, ...]:
+        return tuple(self._commands)
+
+    # -- entry points -------------------------------------------------------------------------
+
+    def handle_line(self, line: bytes, now: float) -> bytes:
+        """One request line in, one reply line (ending in b"\\n") out; never raises."""
+        request_id: object = None
+        cmd: str | None = None
+        try:
+            self.counters["requests"] += 1
+            request = self._parse(line)
+            request_id = self._request_id(request)
+            raw_cmd = request.get("cmd")
+            if not isinstance(raw_cmd, str):
+                raise _RejectedError(
+                    ErrorCode.BAD_REQUEST,
+                    "cmd: missing" if raw_cmd is None else "cmd: must be a string",
+                )
+            handler = self._commands.get(raw_cmd)
+            if handler is None:
+                raise _RejectedError(
+                    ErrorCode.UNKNOWN_COMMAND,
+                    f"unknown command {raw_cmd[:40]!r} (one of {', '.join(self._commands)})",
+                )
+            cmd = raw_cmd
+            self.counters[f"cmd.{cmd}"] += 1
+            result = handler(_Fields(request), now)
+            return _encode({"id": request_id, "ok": True, "cmd": cmd, **result})
+        except _RejectedError as rejected:
+            self.counters[f"error.{rejected.code.value}"] += 1
+            return error_line(
+                rejected.code,
+                rejected.message,
+                request_id=request_id,
+                cmd=cmd,
+                details=rejected.details,
+            )
+        except Exception as err:  # the socket must survive any bug behind it
+            self.counters["error.internal_error"] += 1
+            return error_line(
+                ErrorCode.INTERNAL_ERROR,
+                f"{type(err).__name__}: {err}"[:500],
+                request_id=request_id,
+                cmd=cmd,
+            )
+
+    def restore(self) -> RestoreOutcome:
+        """Install the saved law, gains and geometry over the configured ones (at start-up).
+
+        When the saved geometry violates H5 on the loaded path, the configured geometry is kept
+        (and said so); the saved law and gains are still restored.
+        """
+        store = self.state_store
+        if store is None:
+            return RestoreOutcome(False, "no state file configured")
+        state = store.load()
+        if state is None:
+            self._state_problem = store.problem
+            return RestoreOutcome(False, store.problem or f"no saved state in {store.path}")
+        current = self.core.settings
+        candidate = replace(current, law=state.law, gains=state.gains, implement=state.implement)
+        message = (
+            f"restored law {state.law.value}, implement {state.implement.name} "
+            f"(Ts {state.implement.ts:+.3f} m, Ty {state.implement.ty:+.3f} m) from {store.path}"
+        )
+        controller = self.core.controller
+        if controller is not None:
+            h5 = check_h5(state.implement, controller.path.max_abs_curvature)
+            if not h5.ok:
+                candidate = replace(candidate, implement=current.implement)
+                message = (
+                    f"restored law {state.law.value} and gains from {store.path}; kept the "
+                    f"configured implement {current.implement.name}: {h5.message}"
+                )
+        self.core.apply_settings(candidate)
+        return RestoreOutcome(True, message)
+
+    # -- parsing ------------------------------------------------------------------------------
+
+    def _parse(self, line: bytes) -> dict[str, object]:
+        if len(line) > MAX_LINE_BYTES:
+            raise _RejectedError(
+                ErrorCode.LINE_TOO_LONG, f"request longer than {MAX_LINE_BYTES} bytes"
+            )
+        try:
+            text = line.decode("utf-8")
+        except UnicodeDecodeError:
+            raise _RejectedError(ErrorCode.BAD_JSON, "request is not UTF-8 text") from None
+        text = text.strip()
+        if not text:
+            raise _RejectedError(ErrorCode.BAD_JSON, "empty request")
+        try:
+            data = json.loads(
+                text, parse_constant=_reject_constant, object_pairs_hook=_no_duplicates
+            )
+        except RecursionError:
+            raise _RejectedError(ErrorCode.BAD_JSON, "request nested too deeply") from None
+        except ValueError as err:
+            raise _RejectedError(ErrorCode.BAD_JSON, f"not valid JSON: {err}"[:300]) from None
+        if not isinstance(data, dict):
+            raise _RejectedError(
+                ErrorCode.BAD_REQUEST, f"request must be a JSON object, got {_type_name(data)}"
+            )
+        return data
+
+    @staticmethod
+    def _request_id(request: Mapping[str, object]) -> object:
+        value = request.get("id")
+        if value is None:
+            return None
+        if isinstance(value, int) and not isinstance(value, bool):
+            if abs(value) < _MAX_SAFE_INT:
+                return value
+            raise _RejectedError(ErrorCode.BAD_REQUEST, "id: integers must be below 2^53 in size")
+        if isinstance(value, str) and len(value) <= MAX_ID_LENGTH:
+            return value
+        raise _RejectedError(
+            ErrorCode.BAD_REQUEST,
+            f"id: must be an integer, a string of at most {MAX_ID_LENGTH} characters or null",
+        )
+
+    # -- commands -----------------------------------------------------------------------------
+
+    def _status(self, fields: _Fields, now: float) -> dict[str, object]:
+        fields.finish()
+        core = self.core
+        settings = core.settings
+        output = core.last_output
+        decision = output.decision if output is not None else None
+        result = output.result if output is not None else None
+        match = result.match if result is not None else None
+        command = result.command if result is not None else None
+        faults = decision.faults if decision is not None else frozenset()
+        deviation = {
+            "y": match.lateral if match is not None else None,
+            "theta_deg": _deg(match.angular) if match is not None else None,
+            "y_t": result.tool_lateral if result is not None else None,
+            "s": match.s if match is not None else None,
+            "c": match.curvature if match is not None else None,
+            "path_status": match.status.value if match is not None else None,
+        }
+        command_view = {
+            "angle_deg": _deg(output.angle) if output is not None else None,
+            "enabled": output.enabled if output is not None else False,
+            "kind": decision.command.value if decision is not None else None,
+            "law_angle_deg": _deg(command.angle) if command is not None else None,
+            "measured_angle_deg": _deg(output.measured_angle) if output is not None else None,
+            "saturated": command.saturated if command is not None else None,
+            "cannot_command": (
+                command.cannot_command.value
+                if command is not None and command.cannot_command is not None
+                else None
+            ),
+        }
+        store = self.state_store
+        return {
+            "mode": core.mode.value,
+            "faults": [
+                {"name": fault.value, "description": fault.description}
+                for fault in Fault
+                if fault in faults
+            ],
+            "law_reason": decision.law_reason if decision is not None else None,
+            "fix_quality": _fix_quality(core),
+            "deviation": deviation,
+            "command": command_view,
+            "law": settings.law.value,
+            "gains": _gains_view(settings.gains),
+            "geometry": _geometry_view(settings.implement),
+            "tool_error_source": settings.tool_error.value,
+            "path": _path_view(core),
+            "counters": {str(k): int(v) for k, v in sorted(core.counters.items())},
+            "requests": {str(k): int(v) for k, v in sorted(self.counters.items())},
+            "tick_age": now - decision.at if decision is not None else None,
+            "state": {
+                "file": str(store.path) if store is not None else None,
+                "problem": self._state_problem,
+            },
+        }
+
+    def _engage(self, fields: _Fields, now: float) -> dict[str, object]:
+        fields.finish()
+        result = self.core.request_engage(now)
+        if not result.accepted:
+            reasons = list(result.reasons)
+            raise _RejectedError(
+                ErrorCode.REFUSED,
+                f"engage refused in mode {result.mode.value}"
+                + (f": {'; '.join(reasons)}" if reasons else ""),
+                {
+                    "mode": result.mode.value,
+                    "faults": sorted(f.value for f in result.faults),
+                    "reasons": reasons,
+                },
+            )
+        return {"mode": result.mode.value}
+
+    def _disengage(self, fields: _Fields, now: float) -> dict[str, object]:
+        fields.finish()
+        result = self.core.request_disengage(now)
+        if not result.accepted:  # pragma: no cover - the supervisor accepts it in every mode
+            raise _RejectedError(
+                ErrorCode.REFUSED,
+                f"disengage refused in mode {result.mode.value}",
+                {"mode": result.mode.value, "reasons": list(result.reasons)},
+            )
+        return {"mode": result.mode.value}
+
+    def _law(self, fields: _Fields, now: float) -> dict[str, object]:
+        name = fields.string("law", max_length=64)
+        fields.finish()
+        try:
+            law = LawName(name)
+        except ValueError:
+            raise _RejectedError(
+                ErrorCode.UNKNOWN_LAW,
+                f"unknown law {name!r} (one of {', '.join(law.value for law in LawName)})",
+            ) from None
+        old = self.core.settings
+        new = replace(old, law=law)
+        self.core.apply_settings(new)
+        return {
+            "law": {"old": old.law.value, "new": law.value},
+            "regulates": _regulates(law),
+            "effect": _law_effect(law, new.implement),
+            **self._persist(new),
+        }
+
+    def _gains(self, fields: _Fields, now: float) -> dict[str, object]:
+        old = self.core.settings
+        given = {
+            key: fields.number(key, low=low, high=high, low_open=True)
+            for key, (low, high) in GAIN_RANGES.items()
+            if fields.has(key)
+        }
+        match_classical = (
+            fields.boolean("match_classical") if fields.has("match_classical") else False
+        )
+        fields.finish()
+        if not given and not match_classical:
+            raise _RejectedError(
+                ErrorCode.BAD_REQUEST,
+                "gains: give at least one of k_y, k_theta, kp, kd (or match_classical)",
+            )
+        if match_classical and ("kp" in given or "kd" in given):
+            raise _RejectedError(ErrorCode.BAD_REQUEST, "gains: match_classical excludes kp and kd")
+        current = _gains_view(old.gains)
+        values = {**current, **given}
+        try:
+            backstepping = BacksteppingGains(k_y=values["k_y"], k_theta=values["k_theta"])
+            classical = (
+                ClassicalGains.matching(backstepping)
+                if match_classical
+                else ClassicalGains(kp=values["kp"], kd=values["kd"])
+            )
+        except ImplementdError as err:
+            raise _RejectedError(ErrorCode.OUT_OF_RANGE, str(err)) from None
+        gains = Gains(classical=classical, backstepping=backstepping)
+        new = replace(old, gains=gains)
+        self.core.apply_settings(new)
+        return {
+            "gains": {"old": current, "new": _gains_view(gains)},
+            "settling_distance": {
+                "law": old.law.value,
+                "old": _settling(old.law, old.gains),
+                "new": _settling(old.law, gains),
+            },
+            **self._persist(new),
+        }
+
+    def _geometry(self, fields: _Fields, now: float) -> dict[str, object]:
+        geometry = self._requested_geometry(fields)
+        old = self.core.settings
+        controller = self.core.controller
+        h5_view: dict[str, object] | None = None
+        if controller is not None:
+            h5 = check_h5(geometry, controller.path.max_abs_curvature)
+            h5_view = {
+                "ok": h5.ok,
+                "reach": h5.reach,
+                "min_radius": h5.min_radius if math.isfinite(h5.min_radius) else None,
+                "message": h5.message,
+            }
+            if not h5.ok:
+                raise _RejectedError(
+                    ErrorCode.H5_VIOLATED,
+                    h5.message,
+                    {"reach": h5.reach, "min_radius": h5.min_radius},
+                )
+        preview = self._tool_preview(old, geometry)
+        limit = self.core.config.supervisor.max_tool_lateral
+        if (
+            self.core.mode is Mode.ENGAGED
+            and preview is not None
+            and isinstance(new_yt := preview.get("y_t_new"), float)
+            and abs(new_yt) > limit
+        ):
+            raise _RejectedError(
+                ErrorCode.WOULD_FAULT,
+                f"while engaged, the new geometry puts y_T at {new_yt:+.3f} m, beyond the "
+                f"{limit:.3f} m tool-deviation limit: the supervisor would fault and drop "
+                "steering at the next tick; disengage, change, re-engage",
+                {"tool_error": preview},
+            )
+        new = replace(old, implement=geometry)
+        self.core.apply_settings(new)
+        return {
+            "geometry": {"old": _geometry_view(old.implement), "new": _geometry_view(geometry)},
+            "h5": h5_view,
+            "tool_error": preview,
+            **self._persist(new),
+        }
+
+    def _requested_geometry(self, fields: _Fields) -> ImplementGeometry:
+        if fields.has("preset"):
+            name = fields.string("preset", max_length=64)
+            if any(fields.has(key) for key in ("ts", "ty", "name", "description")):
+                raise _RejectedError(
+                    ErrorCode.BAD_REQUEST, "geometry: give either preset or ts/ty, not both"
+                )
+            fields.finish()
+            preset = self.presets.get(name)
+            if preset is None:
+                known = ", ".join(sorted(self.presets)) or "none loaded"
+                raise _RejectedError(
+                    ErrorCode.UNKNOWN_PRESET, f"unknown preset {name!r} (known: {known})"
+                )
+            return preset
+        if not (fields.has("ts") and fields.has("ty")):
+            raise _RejectedError(
+                ErrorCode.BAD_REQUEST, "geometry: give ts and ty (metres), or preset"
+            )
+        ts = fields.number("ts", low=-MAX_OFFSET, high=MAX_OFFSET, unit="m")
+        ty = fields.number("ty", low=-MAX_OFFSET, high=MAX_OFFSET, unit="m")
+        name = fields.string("name", max_length=64) if fields.has("name") else "custom"
+        if not valid_preset_name(name):
+            raise _RejectedError(
+                ErrorCode.BAD_REQUEST,
+                "name: lower-case letters, digits, '.', '_', '-'; at most 64 characters",
+            )
+        description = (
+            fields.string("description", max_length=MAX_DESCRIPTION)
+            if fields.has("description")
+            else ""
+        )
+        fields.finish()
+        try:
+            return ImplementGeometry(ts=ts, ty=ty, name=name, description=description)
+        except ImplementdError as err:  # pragma: no cover - the ranges above are tighter
+            raise _RejectedError(ErrorCode.OUT_OF_RANGE, str(err)) from None
+
+    def _tool_preview(
+        self, old: ControlSettings, geometry: ImplementGeometry
+    ) -> dict[str, object] | None:
+        """y_T now (eq. RelationEcart) with the old and the new geometry, from the last tick."""
+        output = self.core.last_output
+        result = output.result if output is not None else None
+        match = result.match if result is not None else None
+        if match is None or match.angular is None:
+            return None
+        y, theta, c = match.lateral, match.angular, match.curvature
+        y_t_old = tool_lateral_local_circle(y, theta, c, old.implement)
+        y_t_new = tool_lateral_local_circle(y, theta, c, geometry)
+        change = y_t_new - y_t_old if y_t_old is not None and y_t_new is not None else None
+        engaged = self.core.mode is Mode.ENGAGED
+        return {
+            "y": y,
+            "theta_deg": math.degrees(theta),
+            "c": c,
+            "y_t_old": y_t_old,
+            "y_t_new": y_t_new,
+            "change": change,
+            "limit": self.core.config.supervisor.max_tool_lateral,
+            "effect": _geometry_effect(old.law, engaged, y_t_old, y_t_new, geometry),
+        }
+
+    def _presets(self, fields: _Fields, now: float) -> dict[str, object]:
+        fields.finish()
+        controller = self.core.controller
+        return {
+            "presets": [
+                {
+                    "name": preset.name,
+                    "description": preset.description,
+                    "ts": preset.ts,
+                    "ty": preset.ty,
+                    "h5_ok": controller.h5_ok(preset) if controller is not None else None,
+                }
+                for _, preset in sorted(self.presets.items())
+            ],
+            "active": self.core.settings.implement.name,
+        }
+
+    def _path(self, fields: _Fields, now: float) -> dict[str, object]:
+        file = fields.string("file", max_length=MAX_FILE_LENGTH)
+        fields.finish()
+        if "\x00" in file or not file.startswith("/"):
+            raise _RejectedError(
+                ErrorCode.BAD_REQUEST,
+                "file: must be an absolute path (the daemon's working directory is not yours)",
+            )
+        if self.core.mode is Mode.ENGAGED:
+            raise _RejectedError(
+                ErrorCode.NOT_WHILE_ENGAGED, "cannot change the path while engaged; disengage"
+            )
+        try:
+            path = self.path_loader(file)
+        except (ImplementdError, OSError, ValueError) as err:
+            raise _RejectedError(ErrorCode.PATH_INVALID, str(err)[:500]) from None
+        if path.datum is None:
+            raise _RejectedError(
+                ErrorCode.PATH_INVALID,
+                f"path '{path.name}' has no datum: GNSS positions cannot be placed on it",
+            )
+        h5 = check_h5(self.core.settings.implement, path.max_abs_curvature)
+        if not h5.ok:
+            raise _RejectedError(
+                ErrorCode.H5_VIOLATED,
+                f"{h5.message}; select another implement first",
+                {"reach": h5.reach, "min_radius": h5.min_radius},
+            )
+        try:
+            self.core.load_path(path)
+        except ImplementdError as err:  # pragma: no cover - the datum was checked above
+            raise _RejectedError(ErrorCode.PATH_INVALID, str(err)) from None
+        return {"path": _path_view(self.core)}
+
+    # -- persistence --------------------------------------------------------------------------
+
+    def _persist(self, settings: ControlSettings) -> dict[str, object]:
+        store = self.state_store
+        if store is None:
+            return {"persisted": False}
+        state = PersistedState(law=settings.law, gains=settings.gains, implement=settings.implement)
+        try:
+            store.save(state)
+        except OSError as err:
+            self.counters["state_save_failed"] += 1
+            self._state_problem = f"{store.path}: save failed: {err.strerror or err}"
+            return {
+                "persisted": False,
+                "warning": f"applied, but not saved ({self._state_problem}): "
+                "it will not survive a restart",
+            }
+        self._state_problem = None
+        return {"persisted": True}
+
+
+def _geometry_effect(
+    law: LawName,
+    engaged: bool,
+    y_t_old: float | None,
+    y_t_new: float | None,
+    geometry: ImplementGeometry,
+) -> str:
+    if y_t_new is None:
+        return "y_T is undefined by the local-circle formula at this pose (|c| too large)"
+    old_text = f"{y_t_old:+.3f} m" if y_t_old is not None else "undefined"
+    jump = f"y_T goes from {old_text} to {y_t_new:+.3f} m at the next tick"
+    if not engaged:
+        return f"not engaged: {jump}; nothing is commanded until engage"
+    if law is LawName.CLASSICAL:
+        return (
+            f"{jump}; the classical law regulates the rear axle, so the implement stays offset "
+            f"(about Ty = {geometry.ty:+.3f} m on straights)"
+        )
+    if law is LawName.LINE_SHIFT:
+        return f"{jump}; the line shifts by -Ty = {-geometry.ty:+.3f} m and the law converges to it"
+    return f"{jump}; the law steers the implement back onto the path"
