@@ -419,9 +419,11 @@ def test_kernel_filters_are_socketcan_only_so_foreign_ids_still_reach_the_receiv
     # python-can would filter a virtual bus in software and drop error frames with it.
     channel = channel_name()
 
+    readings: list[Reading] = []
+
     async def body() -> None:
         link = CanLink(
-            virtual(channel, kernel_filters=True), protocol, CanReceiver(protocol), print
+            virtual(channel, kernel_filters=True), protocol, CanReceiver(protocol), readings.append
         )
         await link.start()
         peer = peer_bus(channel)
@@ -438,6 +440,7 @@ def test_kernel_filters_are_socketcan_only_so_foreign_ids_still_reach_the_receiv
             peer.shutdown()
             await link.close()
         assert link.stats["rejected"] == {"unknown_id": 1, "error_frame": 1}
+        assert readings == []
         assert link.health(0.0).state is BusState.BUS_OFF
 
     run(body)

@@ -88,7 +88,7 @@ from implementd.errors import ConfigError
 __all__ = ["LOG_SUMMARY_INTERVAL", "CanLink", "CanLinkStats", "CanSettings"]
 
 _KEY: Final = "can"
-LOG_SUMMARY_INTERVAL: Final = 1.0  # s between rejected-frame / send-failure summaries
+LOG_SUMMARY_INTERVAL: Final = 5.0  # s between rejected-frame / send-failure summaries
 _DEBUG_PER_WINDOW: Final = 10  # debug lines for rejected frames per summary window
 _NOTIFIER_POLL: Final = 0.05  # s, recv timeout of the Notifier's thread: bounds close()
 _STOP_JOIN: Final = 2.0  # s, longest wait for the Notifier's thread on close
@@ -237,10 +237,9 @@ class _Listener(can.Listener):
 class _OpenAttempt:
     """Hand-over between the executor thread that opens the bus and the loop that awaits it."""
 
-    __slots__ = ("abandoned", "bus")
+    __slots__ = ("bus",)
 
     def __init__(self) -> None:
-        self.abandoned = False
         self.bus: can.BusABC | None = None
 
 
@@ -434,7 +433,8 @@ class CanLink:
                         retry_in=delay,
                     )
                 else:
-                    return True
+                    # A close() that arrived meanwhile tears this bus down as soon as it runs.
+                    return self._epoch == epoch
             if max_attempts is not None and attempt >= max_attempts:
                 return False
             await asyncio.sleep(delay)
@@ -483,8 +483,7 @@ class CanLink:
             return await asyncio.shield(future)
         except asyncio.CancelledError:
             # The worker cannot be interrupted: shut down whatever it opens.
-            attempt.abandoned = True
-            future.add_done_callback(lambda _: self._abandon(attempt))
+            future.add_done_callback(lambda done: self._abandon(done, attempt))
             raise
         except can.CanInitializationError:
             raise
@@ -494,7 +493,9 @@ class CanLink:
                 f"{_describe(err)}"
             ) from err
 
-    def _abandon(self, attempt: _OpenAttempt) -> None:
+    def _abandon(self, future: asyncio.Future[can.BusABC], attempt: _OpenAttempt) -> None:
+        if not future.cancelled():
+            future.exception()  # retrieved: asyncio need not report it
         if attempt.bus is not None:
             self._shutdown_bus(attempt.bus)
             attempt.bus = None
@@ -631,7 +632,10 @@ class CanLink:
     # -- send --------------------------------------------------------------------------------
 
     def send(self, msg: can.Message) -> bool:
-        """Transmit ``msg`` without blocking. Never raises; returns True if the bus took it."""
+        """Transmit ``msg`` without blocking. Never raises; returns True if the bus took it.
+
+        Call it from the event loop's thread (like everything else here).
+        """
         bus = self._bus
         if bus is None:
             return self._send_failed("link closed", self._clock())
