@@ -312,16 +312,19 @@ def test_watchdog_tick_property(
     interval = usec / 2e6
     now = 50.0
     pings: list[float] = []
+    received = 0
     for step in steps:
         now += step
         due = not pings or now >= pings[-1] + interval
         assert notifier.watchdog_tick(now) is due
         if due:
             pings.append(now)
+        received += len(_drain(server))  # keep the queue empty: EAGAIN is another test
     # Never faster than the interval; the first tick always pings.
     assert pings[0] == 50.0 + steps[0]
     assert all(b - a >= interval for a, b in itertools.pairwise(pings))
-    assert len(_drain(server)) == len(pings) == notifier.stats.watchdog_pings
+    assert received == len(pings) == notifier.stats.watchdog_pings
+    assert notifier.stats.failed == 0
     notifier.close()
 
 
