@@ -217,9 +217,8 @@ class _Notifier(can.Notifier):
 class _Listener(can.Listener):
     """Forwards to its CanLink while active; one per opened bus."""
 
-    def __init__(self, link: CanLink, generation: int) -> None:
+    def __init__(self, link: CanLink) -> None:
         self.link = link
-        self.generation = generation
         self.active = True
 
     def on_message_received(self, msg: can.Message) -> None:
@@ -268,7 +267,6 @@ class CanLink:
         )
         self._lock = asyncio.Lock()
         self._epoch = 0  # bumped by close(): a reopen() in progress gives up
-        self._generation = 0
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
         self._listener: _Listener | None = None
@@ -454,8 +452,7 @@ class CanLink:
         bus = await self._create_bus(loop)
         try:
             filtered = self._install_filters(bus)
-            self._generation += 1
-            listener = _Listener(self, self._generation)
+            listener = _Listener(self)
             threaded = not _has_fileno(bus)
             notifier = _Notifier(bus, [listener], timeout=_NOTIFIER_POLL, loop=loop)
         except Exception as err:
