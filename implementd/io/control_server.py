@@ -1,0 +1,300 @@
+"""The control socket: an asyncio Unix-domain server in front of :class:`ControlHandler`.
+
+Theory of operation
+-------------------
+The protocol (newline-delimited JSON requests and replies, error codes) is documented in
+:mod:`implementd.control`; this module only moves lines. It runs on the daemon's single event
+loop next to the control loop, so it must never hold the loop for long nor let a client do so:
+
+* **Start**: the socket's directory must exist (systemd ``RuntimeDirectory=``). A socket file
+  already there is probed: if something accepts a connection another daemon is listening and
+  the start is refused; if the connection is refused the file is stale (a crash) and is removed.
+  A path that exists but is not a socket is never removed. After ``bind`` the file is chmod-ed
+  to ``mode`` (0660: owner and group may steer; the directory's own permissions cover the
+  instant between bind and chmod).
+* **Per client**: lines are read with ``readuntil(b"\\n")`` under a ``limit`` of
+  ``max_line_bytes`` (so a client can make the daemon buffer at most about twice that); a longer
+  line gets a ``line_too_long`` reply and the connection is closed. Each wait for a line is
+  bounded by ``idle_timeout`` (a client that connects and says nothing is told
+  ``idle_timeout`` and closed); each reply is written and drained within ``write_timeout`` (a
+  client that never reads is dropped instead of buffering replies forever). After every request
+  the client yields to the loop (``sleep(0)``), so a flood of buffered lines is interleaved with
+  the control ticks rather than processed in one burst. Blank lines are ignored; a final line
+  without a newline before EOF is still answered.
+* **Bounded clients**: beyond ``max_clients`` concurrent connections a newcomer gets
+  ``too_many_clients`` and is closed at once.
+* Each line goes to ``handler.handle_line(line, clock())``; the reply is one line.
+* **Close**: stop listening, cancel the clients, remove the socket file (only if it is still
+  the one this server bound).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import os
+import stat
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Protocol
+
+import structlog
+from structlog.typing import FilteringBoundLogger
+
+from implementd.control import MAX_LINE_BYTES, ErrorCode, error_line
+from implementd.errors import ConfigError
+
+DEFAULT_SOCKET = Path("/run/implementd/control.sock")
+_PROBE_TIMEOUT = 1.0
+
+
+class LineHandler(Protocol):
+    def handle_line(self, line: bytes, now: float) -> bytes: ...
+
+
+@dataclass(frozen=True, slots=True)
+class ControlServerSettings:
+    """Where and how to listen; times in seconds."""
+
+    path: Path = DEFAULT_SOCKET
+    mode: int = 0o660
+    max_line_bytes: int = MAX_LINE_BYTES
+    idle_timeout: float = 30.0
+    write_timeout: float = 5.0
+    max_clients: int = 8
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.mode <= 0o777:
+            raise ConfigError("control.mode", f"must be a permission mode, got {self.mode:o}")
+        if self.max_line_bytes < 64:
+            raise ConfigError("control.max_line_bytes", "must be at least 64")
+        for key, value in (
+            ("control.idle_timeout", self.idle_timeout),
+            ("control.write_timeout", self.write_timeout),
+        ):
+            if not value > 0.0:
+                raise ConfigError(key, f"must be > 0 s, got {value!r}")
+        if self.max_clients < 1:
+            raise ConfigError("control.max_clients", "must be at least 1")
+        # AF_UNIX paths are limited to 107 bytes on Linux: fail at start, naming the key.
+        if len(os.fsencode(self.path)) > 107:
+            raise ConfigError("control.socket", f"path longer than 107 bytes: {self.path}")
+
+
+class ControlServer:
+    """Serves the control socket until :meth:`close`."""
+
+    def __init__(
+        self,
+        handler: LineHandler,
+        settings: ControlServerSettings,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        logger: FilteringBoundLogger | None = None,
+    ) -> None:
+        self.handler = handler
+        self.settings = settings
+        self.clock = clock
+        self.log: FilteringBoundLogger = logger or structlog.get_logger(__name__)
+        self.stats: Counter[str] = Counter()
+        self._server: asyncio.base_events.Server | None = None
+        self._tasks: set[asyncio.Task[object]] = set()
+        self._identity: tuple[int, int] | None = None
+
+    @property
+    def path(self) -> Path:
+        return self.settings.path
+
+    @property
+    def clients(self) -> int:
+        return len(self._tasks)
+
+    @property
+    def serving(self) -> bool:
+        return self._server is not None
+
+    async def __aenter__(self) -> ControlServer:
+        await self.start()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()
+
+    # -- lifecycle ----------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        if self._server is not None:
+            return
+        path = self.path
+        if not path.parent.is_dir():
+            raise ConfigError("control.socket", f"directory {path.parent} does not exist")
+        await self._clear_stale(path)
+        try:
+            server = await asyncio.start_unix_server(
+                self._client, path=str(path), limit=self.settings.max_line_bytes
+            )
+        except OSError as err:
+            raise ConfigError(
+                "control.socket", f"cannot listen on {path}: {err.strerror or err}"
+            ) from err
+        try:
+            os.chmod(path, self.settings.mode)
+            info = os.stat(path)
+        except OSError as err:
+            server.close()
+            raise ConfigError(
+                "control.socket", f"cannot set mode of {path}: {err.strerror or err}"
+            ) from err
+        self._identity = (info.st_dev, info.st_ino)
+        self._server = server
+        self.log.info("control_socket_listening", path=str(path), mode=f"{self.settings.mode:o}")
+
+    async def _clear_stale(self, path: Path) -> None:
+        try:
+            info = os.lstat(path)
+        except FileNotFoundError:
+            return
+        if not stat.S_ISSOCK(info.st_mode):
+            raise ConfigError(
+                "control.socket", f"{path} exists and is not a socket; not removing it"
+            )
+        try:
+            async with asyncio.timeout(_PROBE_TIMEOUT):
+                _, writer = await asyncio.open_unix_connection(str(path))
+        except (ConnectionRefusedError, FileNotFoundError):
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+            self.log.info("control_socket_stale_removed", path=str(path))
+            return
+        except TimeoutError:
+            raise ConfigError(
+                "control.socket", f"{path} is busy (a listener that does not accept)"
+            ) from None
+        except OSError as err:
+            if err.errno == errno.ECONNREFUSED:  # pragma: no cover - mapped above
+                return
+            raise ConfigError(
+                "control.socket", f"cannot probe {path}: {err.strerror or err}"
+            ) from err
+        writer.close()
+        with contextlib.suppress(OSError):
+            await writer.wait_closed()
+        raise ConfigError(
+            "control.socket", f"another daemon is already listening on {path}; refusing to start"
+        )
+
+    async def close(self) -> None:
+        server = self._server
+        self._server = None
+        if server is not None:
+            server.close()
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        if tasks:
+            await asyncio.gather(*tasks, return_exceptions=True)
+        if server is not None:
+            with contextlib.suppress(Exception):
+                await server.wait_closed()
+            self._remove_socket()
+            self.log.info("control_socket_closed", path=str(self.path))
+
+    def _remove_socket(self) -> None:
+        identity, self._identity = self._identity, None
+        try:
+            info = os.lstat(self.path)
+        except OSError:
+            return
+        if identity == (info.st_dev, info.st_ino):
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+
+    # -- clients ------------------------------------------------------------------------------
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        if task is None:  # pragma: no cover - callbacks always run in a task
+            writer.close()
+            return
+        self._tasks.add(task)
+        self.stats["connections"] += 1
+        try:
+            if len(self._tasks) > self.settings.max_clients:
+                self.stats["refused_too_many"] += 1
+                self.log.warning("control_client_refused", clients=len(self._tasks) - 1)
+                await self._send(
+                    writer,
+                    error_line(
+                        ErrorCode.TOO_MANY_CLIENTS,
+                        f"at most {self.settings.max_clients} control clients at once",
+                    ),
+                )
+                return
+            await self._serve(reader, writer)
+        except (ConnectionError, TimeoutError):
+            self.stats["dropped"] += 1
+        finally:
+            self._tasks.discard(task)
+            writer.close()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        settings = self.settings
+        while True:
+            final = False
+            try:
+                async with asyncio.timeout(settings.idle_timeout):
+                    line = await reader.readuntil(b"\n")
+            except TimeoutError:
+                self.stats["idle_timeouts"] += 1
+                await self._send(
+                    writer,
+                    error_line(
+                        ErrorCode.IDLE_TIMEOUT,
+                        f"no request for {settings.idle_timeout:g} s; closing",
+                    ),
+                )
+                return
+            except asyncio.LimitOverrunError:
+                self.stats["lines_too_long"] += 1
+                self.log.info("control_line_too_long", limit=settings.max_line_bytes)
+                await self._send(
+                    writer,
+                    error_line(
+                        ErrorCode.LINE_TOO_LONG,
+                        f"request line longer than {settings.max_line_bytes} bytes; closing",
+                    ),
+                )
+                return
+            except asyncio.IncompleteReadError as eof:
+                line, final = eof.partial, True
+            if line.strip():
+                self.stats["requests"] += 1
+                await self._send(writer, self._handle(line))
+            if final:
+                return
+            await asyncio.sleep(0)  # let the control loop's timers run between requests
+
+    def _handle(self, line: bytes) -> bytes:
+        try:
+            reply = self.handler.handle_line(line, self.clock())
+        except Exception as err:  # the handler promises not to raise; do not trust it blindly
+            self.log.error("control_handler_failed", error=repr(err))
+            return error_line(ErrorCode.INTERNAL_ERROR, f"{type(err).__name__}: {err}"[:500])
+        return reply if reply.endswith(b"\n") else reply + b"\n"
+
+    async def _send(self, writer: asyncio.StreamWriter, data: bytes) -> None:
+        if writer.is_closing():
+            raise ConnectionResetError("client went away")
+        writer.write(data)
+        async with asyncio.timeout(self.settings.write_timeout):
+            await writer.drain()

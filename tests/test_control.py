@@ -1,0 +1,811 @@
+"""Control-socket requests against a real ControlCore fed with real NMEA bytes and CAN frames."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path as FilePath
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from implementd.canproto import CanProtocol, RollingCounter, load_protocol
+from implementd.config import DaemonConfig, load_config
+from implementd.control import MAX_LINE_BYTES, ControlHandler, ErrorCode
+from implementd.errors import PathError
+from implementd.estimation import Pose2D, antenna_from_rear_axle
+from implementd.geodesy import Datum, enu_to_geodetic
+from implementd.geometry import ImplementGeometry
+from implementd.laws import LawName
+from implementd.nmea import NmeaReceiver, format_gga, format_hdt
+from implementd.path import Path, load_path
+from implementd.presets import load_presets
+from implementd.runtime import ControlCore
+from implementd.state import StateStore
+from implementd.supervisor import Mode
+
+REPO = FilePath(__file__).resolve().parents[1]
+DATUM = Datum(45.7597, 3.1106, 400.0)
+PERIOD = 0.02
+SPEED = 0.75
+PRESETS = load_presets(REPO / "config" / "implements")
+CODES = {code.value for code in ErrorCode}
+
+
+def make_config(tmp_path: FilePath) -> DaemonConfig:
+    file = tmp_path / "implementd.toml"
+    file.write_text(
+        f"""
+[gnss]
+port = "/dev/null"
+[can]
+interface = "virtual"
+channel = "unused"
+dbc = "{REPO / "dbc" / "implementd.dbc"}"
+[vehicle]
+wheelbase = 1.2
+antenna = [0.6, 0.0, 1.5]
+[control]
+law = "backstepping"
+[supervisor]
+fix_debounce = 0.2
+"""
+    )
+    return load_config(file)
+
+
+def straight_path(name: str = "straight") -> Path:
+    xs = np.linspace(0.0, 200.0, 401)
+    return Path.from_enu(
+        np.column_stack([xs, np.zeros_like(xs)]), datum=DATUM, smoothing_length=0.0, name=name
+    )
+
+
+def curved_path(radius: float) -> Path:
+    """60 m east, then a left quarter circle of ``radius``, then 30 m north."""
+    straight = np.column_stack([np.linspace(0.0, 60.0, 121), np.zeros(121)])
+    angles = np.linspace(0.0, math.pi / 2, 200)[1:]
+    arc = np.column_stack([60.0 + radius * np.sin(angles), radius * (1.0 - np.cos(angles))])
+    top = np.column_stack([np.full(60, 60.0 + radius), radius + np.linspace(0.5, 30.0, 60)])
+    return Path.from_enu(
+        np.vstack([straight, arc, top]), datum=DATUM, smoothing_length=0.0, name="curve"
+    )
+
+
+class World:
+    """A vehicle near an east-bound straight, speaking real NMEA and CAN to a ControlCore."""
+
+    def __init__(
+        self,
+        tmp_path: FilePath,
+        *,
+        lateral: float = 0.0,
+        yaw: float = 0.0,
+        path: Path | None = None,
+        state_store: StateStore | None = None,
+        paths: dict[str, Path] | None = None,
+    ) -> None:
+        self.config = make_config(tmp_path)
+        self.protocol: CanProtocol = load_protocol(self.config.can.dbc)
+        self.core = ControlCore(self.config, self.protocol, path or straight_path())
+        self.nmea = NmeaReceiver()
+        self.pose = Pose2D(10.0, lateral, yaw)
+        self.counters = {name: RollingCounter(0) for name in ("steer", "speed", "ecu")}
+        self.paths = paths if paths is not None else {}
+        self.handler = ControlHandler(
+            self.core, PRESETS, state_store=state_store, path_loader=self.load
+        )
+        self.now = 0.0
+        self.next_id = 0
+
+    def load(self, file: str) -> Path:
+        if file in self.paths:
+            return self.paths[file]
+        raise PathError(f"{file}: no such test path")
+
+    def gnss(self, now: float) -> None:
+        east, north = antenna_from_rear_axle(self.pose, self.config.vehicle.antenna)
+        lat, lon, _ = enu_to_geodetic(east, north, 0.0, DATUM)
+        text = format_gga(
+            latitude_deg=lat,
+            longitude_deg=lon,
+            utc_seconds=now % 86400,
+            quality=4,
+            altitude_m=DATUM.height_m,
+        ) + format_hdt(90.0 - math.degrees(self.pose.yaw))
+        for event in self.nmea.feed(text.encode(), now):
+            self.core.on_gnss(event)
+
+    def frame(self, msg: can.Message, now: float) -> None:
+        reading = self.core.receiver.accept(msg, now)
+        if reading is not None:
+            self.core.on_can(reading)
+
+    def vehicle_frames(self, now: float) -> None:
+        for name, make in (
+            ("steer", lambda c: self.protocol.encode_steering_angle(0.0, True, c)),
+            ("speed", lambda c: self.protocol.encode_speed(SPEED, True, c)),
+            (
+                "ecu",
+                lambda c: self.protocol.encode_ecu_status(
+                    autosteer_available=True, override=False, fault=False, counter=c
+                ),
+            ),
+        ):
+            self.frame(make(self.counters[name]), now)
+            self.counters[name] = self.counters[name].next()
+
+    def run(self, duration: float) -> None:
+        """Ticks for ``duration`` s, the vehicle driving straight at SPEED along its yaw."""
+        for _ in range(round(duration / PERIOD)):
+            if round(self.now / PERIOD) % 5 == 0:
+                self.gnss(self.now)
+            self.vehicle_frames(self.now)
+            self.core.tick(self.now)
+            self.now += PERIOD
+            yaw = self.pose.yaw
+            self.pose = Pose2D(
+                self.pose.x + SPEED * PERIOD * math.cos(yaw),
+                self.pose.y + SPEED * PERIOD * math.sin(yaw),
+                yaw,
+            )
+
+    def ask(self, **request: Any) -> dict[str, Any]:
+        self.next_id += 1
+        line = json.dumps({"id": self.next_id, **request}).encode() + b"\n"
+        reply = self.send(line)
+        assert reply["id"] == self.next_id
+        return reply
+
+    def send(self, line: bytes) -> dict[str, Any]:
+        raw = self.handler.handle_line(line, self.now)
+        assert raw.endswith(b"\n")
+        assert raw.count(b"\n") == 1
+        reply: dict[str, Any] = json.loads(raw)
+        return reply
+
+    def ready(self) -> World:
+        self.run(1.0)
+        assert self.core.mode is Mode.READY, self.core.last_output.decision.reasons  # type: ignore[union-attr]
+        return self
+
+    def engaged(self) -> World:
+        self.ready()
+        assert self.ask(cmd="engage")["ok"]
+        self.run(0.2)
+        assert self.core.mode is Mode.ENGAGED
+        return self
+
+
+def error_code(reply: dict[str, Any]) -> str:
+    assert reply["ok"] is False, reply
+    assert set(reply["error"]) >= {"code", "message"}
+    assert reply["error"]["message"]
+    code: str = reply["error"]["code"]
+    return code
+
+
+# --------------------------------------------------------------------------------------------
+# status
+
+
+def test_status_before_any_tick_has_nulls_not_nan(tmp_path: FilePath) -> None:
+    world = World(tmp_path)
+    reply = world.ask(cmd="status")
+    assert reply["ok"]
+    assert reply["cmd"] == "status"
+    assert reply["mode"] == "standby"
+    assert reply["faults"] == []
+    assert reply["fix_quality"] is None
+    assert reply["deviation"]["y"] is None
+    assert reply["deviation"]["y_t"] is None
+    assert reply["command"] == {
+        "angle_deg": None,
+        "enabled": False,
+        "kind": None,
+        "law_angle_deg": None,
+        "measured_angle_deg": None,
+        "saturated": None,
+        "cannot_command": None,
+    }
+    assert reply["tick_age"] is None
+    assert reply["path"]["name"] == "straight"
+    assert reply["path"]["length"] == pytest.approx(200.0, abs=0.01)
+    assert reply["path"]["min_radius"] is None  # a straight: 1/|c| is infinite
+    assert reply["path"]["h5_ok"] is True
+
+
+def test_status_ready_reports_deviations_command_and_settings(tmp_path: FilePath) -> None:
+    th = math.radians(2.0)
+    world = World(tmp_path, lateral=0.3, yaw=th).ready()
+    last = world.pose  # the pose one period after the last tick (within 1 mm of it)
+    world.now += 0.01
+    reply = world.ask(cmd="status")
+    assert reply["mode"] == "ready"
+    assert reply["faults"] == []
+    assert reply["fix_quality"] == 4
+    dev = reply["deviation"]
+    assert dev["y"] == pytest.approx(last.y, abs=2e-3)
+    assert dev["theta_deg"] == pytest.approx(2.0, abs=0.05)
+    # Rear weeder (Ts -2.5, Ty -0.5) on a straight: y_T = y + Ts sin(th) + Ty cos(th).
+    assert dev["y_t"] == pytest.approx(last.y - 2.5 * math.sin(th) - 0.5 * math.cos(th), abs=3e-3)
+    assert dev["s"] == pytest.approx(last.x, abs=0.03)
+    assert dev["path_status"] == "on-path"
+    assert reply["command"]["enabled"] is False
+    assert reply["command"]["kind"] == "disabled"
+    assert reply["command"]["measured_angle_deg"] == pytest.approx(0.0, abs=0.01)
+    assert reply["law"] == "backstepping"
+    assert reply["gains"] == pytest.approx(
+        {"k_y": 0.21, "k_theta": 0.63, "kp": 0.63 * 0.21, "kd": 0.63}
+    )
+    assert reply["geometry"]["name"] == "rear-weeder"
+    assert reply["geometry"]["ts"] == -2.5
+    assert reply["geometry"]["ty"] == -0.5
+    assert reply["path"]["s"] == dev["s"]
+    assert reply["tick_age"] == pytest.approx(0.01 + PERIOD, abs=1e-9)
+    assert reply["counters"]["epochs"] > 0
+    assert reply["requests"]["cmd.status"] == 1
+
+
+def test_status_lists_faults_with_descriptions(tmp_path: FilePath) -> None:
+    world = World(tmp_path)
+    world.core.tick(0.0)  # nothing received yet: GNSS, encoder, ECU... all stale
+    reply = world.ask(cmd="status")
+    names = [fault["name"] for fault in reply["faults"]]
+    assert "gnss_stale" in names
+    assert "encoder_stale" in names
+    assert all(fault["description"] for fault in reply["faults"])
+    assert reply["command"]["angle_deg"] == 0.0
+    assert reply["command"]["kind"] == "disabled"
+
+
+# --------------------------------------------------------------------------------------------
+# engage / disengage
+
+
+def test_engage_refused_in_standby_with_reasons(tmp_path: FilePath) -> None:
+    world = World(tmp_path)
+    world.core.tick(0.0)
+    reply = world.ask(cmd="engage")
+    assert error_code(reply) == "refused"
+    details = reply["error"]["details"]
+    assert details["mode"] == "standby"
+    assert "gnss_stale" in details["faults"]
+    assert any(line.startswith("gnss_stale") for line in details["reasons"])
+    assert world.core.mode is Mode.STANDBY
+
+
+def test_engage_then_disengage(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    reply = world.ask(cmd="engage")
+    assert reply["ok"]
+    assert reply["mode"] == "engaged"
+    world.run(0.1)
+    assert world.core.last_output is not None
+    assert world.core.last_output.enabled
+    reply = world.ask(cmd="disengage")
+    assert reply["ok"]
+    assert reply["mode"] == "ready"
+    world.run(0.1)
+    assert not world.core.last_output.enabled
+
+
+def test_engage_takes_no_fields(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    assert error_code(world.ask(cmd="engage", force=True)) == "bad_request"
+    assert world.core.mode is Mode.READY
+
+
+# --------------------------------------------------------------------------------------------
+# law
+
+
+def test_law_change_applies_and_says_what_it_regulates(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    reply = world.ask(cmd="law", law="classical")
+    assert reply["ok"]
+    assert reply["law"] == {"old": "backstepping", "new": "classical"}
+    assert reply["regulates"] == "O"
+    assert "-0.500 m" in reply["effect"]  # the implement stays at Ty on straights
+    assert world.core.settings.law is LawName.CLASSICAL
+    world.run(0.1)
+    assert world.core.controller is not None
+    assert world.core.controller.settings.law is LawName.CLASSICAL
+    assert world.ask(cmd="law", law="backstepping")["regulates"] == "T"
+
+
+def test_unknown_law_changes_nothing(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    before = world.core.settings
+    reply = world.ask(cmd="law", law="pid")
+    assert error_code(reply) == "unknown_law"
+    assert "backstepping" in reply["error"]["message"]
+    assert world.core.settings is before
+    assert error_code(world.ask(cmd="law", law=3)) == "bad_request"
+    assert error_code(world.ask(cmd="law")) == "bad_request"
+    assert world.core.settings is before
+
+
+# --------------------------------------------------------------------------------------------
+# gains
+
+
+def test_partial_gains_keep_the_others(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    reply = world.ask(cmd="gains", k_y=0.3)
+    assert reply["ok"]
+    assert reply["gains"]["old"]["k_y"] == 0.21
+    assert reply["gains"]["new"] == pytest.approx(
+        {"k_y": 0.3, "k_theta": 0.63, "kp": 0.63 * 0.21, "kd": 0.63}
+    )
+    gains = world.core.settings.gains
+    assert gains.backstepping.k_y == 0.3
+    assert gains.classical.kp == pytest.approx(0.1323)
+    # Backstepping, linearised: y'' + k_theta y' + k_theta k_y y = 0; a stiffer k_y settles
+    # sooner (0.21 -> 0.3 at the same k_theta; zeta drops from 0.87 to 0.72).
+    settling = reply["settling_distance"]
+    assert settling["law"] == "backstepping"
+    assert settling["old"] == pytest.approx(10.41, abs=0.01)  # laws.py docstring: 5 % band
+    assert settling["new"] < settling["old"]
+
+
+def test_match_classical_sets_kp_kd_from_backstepping(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    reply = world.ask(cmd="gains", k_y=0.4, k_theta=1.2, match_classical=True)
+    assert reply["ok"]
+    assert reply["gains"]["new"] == pytest.approx(
+        {"k_y": 0.4, "k_theta": 1.2, "kp": 0.48, "kd": 1.2}
+    )
+
+
+@pytest.mark.parametrize(
+    ("fields", "code"),
+    [
+        ({"k_y": 0.0}, "out_of_range"),
+        ({"k_y": -0.1}, "out_of_range"),
+        ({"k_theta": 10.5}, "out_of_range"),
+        ({"kp": 101}, "out_of_range"),
+        ({"kd": 1e400}, "out_of_range"),  # json.dumps writes Infinity... see below
+        ({"k_y": 10**400}, "out_of_range"),
+        ({"k_y": True}, "bad_request"),
+        ({"k_y": "0.3"}, "bad_request"),
+        ({"k_y": None}, "bad_request"),
+        ({}, "bad_request"),
+        ({"match_classical": "yes"}, "bad_request"),
+        ({"kp": 0.2, "match_classical": True}, "bad_request"),
+        ({"k_y": 0.3, "gain": 1.0}, "bad_request"),
+        ({"k_y": 0.3, "kd": 0.0}, "out_of_range"),  # one bad value: none applied
+    ],
+)
+def test_bad_gains_change_nothing(tmp_path: FilePath, fields: dict[str, Any], code: str) -> None:
+    world = World(tmp_path).ready()
+    before = world.core.settings
+    body = {"id": 7, "cmd": "gains", **fields}
+    if any(isinstance(v, float) and math.isinf(v) for v in fields.values()):
+        line = json.dumps(body).replace("Infinity", "1e400").encode()  # valid JSON, parses to inf
+    else:
+        line = json.dumps(body).encode()
+    reply = world.send(line)
+    assert error_code(reply) == code
+    assert reply["id"] == 7
+    assert reply["cmd"] == "gains"
+    assert world.core.settings is before
+
+
+# --------------------------------------------------------------------------------------------
+# geometry
+
+
+def tool_lateral_straight(y: float, theta: float, ts: float, ty: float) -> float:
+    """T's lateral offset from an east-bound straight: the y of O + R(theta) (Ts, Ty)."""
+    return y + ts * math.sin(theta) + ty * math.cos(theta)
+
+
+def test_geometry_preview_gives_old_and_new_tool_error(tmp_path: FilePath) -> None:
+    yaw = math.radians(3.0)
+    world = World(tmp_path, lateral=0.3, yaw=yaw).ready()
+    reply = world.ask(cmd="geometry", preset="front-hoe")
+    assert reply["ok"], reply
+    assert reply["geometry"]["old"]["name"] == "rear-weeder"
+    assert reply["geometry"]["new"] == {
+        "name": "front-hoe",
+        "description": PRESETS["front-hoe"].description,
+        "ts": 1.8,
+        "ty": 0.0,
+        "reach": 1.8,
+    }
+    tool = reply["tool_error"]
+    y = world.pose.y  # within 1 mm of the last tick's
+    assert tool["y"] == pytest.approx(y, abs=2e-3)
+    assert tool["theta_deg"] == pytest.approx(3.0, abs=0.05)
+    assert tool["c"] == pytest.approx(0.0, abs=1e-9)
+    assert tool["y_t_old"] == pytest.approx(tool_lateral_straight(y, yaw, -2.5, -0.5), abs=3e-3)
+    assert tool["y_t_new"] == pytest.approx(tool_lateral_straight(y, yaw, 1.8, 0.0), abs=3e-3)
+    assert tool["change"] == pytest.approx(tool["y_t_new"] - tool["y_t_old"], abs=1e-12)
+    assert tool["limit"] == 0.5
+    assert tool["effect"].startswith("not engaged")
+    assert reply["h5"]["ok"] is True
+    assert world.core.settings.implement == PRESETS["front-hoe"]
+    # The next tick's y_T is the previewed one (O moved 15 mm meanwhile).
+    world.run(PERIOD)
+    result = world.core.last_output.result  # type: ignore[union-attr]
+    assert result is not None
+    moved = SPEED * PERIOD * math.sin(yaw)
+    assert result.tool_lateral == pytest.approx(tool["y_t_new"] + moved, abs=1e-3)
+
+
+def test_explicit_geometry_with_name_and_description(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    reply = world.ask(cmd="geometry", ts=-1.0, ty=0.75, name="my-hoe", description="trial")
+    assert reply["ok"]
+    assert world.core.settings.implement == ImplementGeometry(-1.0, 0.75, "my-hoe", "trial")
+    reply = world.ask(cmd="geometry", ts=0, ty=0)  # integers are numbers too
+    assert reply["ok"]
+    assert reply["geometry"]["new"]["name"] == "custom"
+
+
+@pytest.mark.parametrize(
+    ("fields", "code"),
+    [
+        ({"ts": 25.0, "ty": 0.0}, "out_of_range"),
+        ({"ts": -1.0, "ty": -20.5}, "out_of_range"),
+        ({"ts": -1.0}, "bad_request"),
+        ({"ty": -1.0}, "bad_request"),
+        ({}, "bad_request"),
+        ({"ts": "1", "ty": 0.0}, "bad_request"),
+        ({"ts": [1.0], "ty": 0.0}, "bad_request"),
+        ({"ts": 1.0, "ty": 0.0, "name": "Bad Name"}, "bad_request"),
+        ({"ts": 1.0, "ty": 0.0, "description": "x" * 201}, "bad_request"),
+        ({"ts": 1.0, "ty": 0.0, "tz": 0.0}, "bad_request"),
+        ({"preset": "rear-weeder", "ts": 1.0}, "bad_request"),
+        ({"preset": "plough"}, "unknown_preset"),
+        ({"preset": 5}, "bad_request"),
+    ],
+)
+def test_bad_geometry_changes_nothing(
+    tmp_path: FilePath, fields: dict[str, Any], code: str
+) -> None:
+    world = World(tmp_path).ready()
+    before = world.core.settings
+    reply = world.ask(cmd="geometry", **fields)
+    assert error_code(reply) == code
+    assert world.core.settings is before
+    if code == "unknown_preset":
+        assert "rear-weeder" in reply["error"]["message"]  # lists the known ones
+
+
+def test_h5_violation_is_rejected_and_changes_nothing(tmp_path: FilePath) -> None:
+    world = World(tmp_path, path=curved_path(4.0))
+    max_c = world.core.controller.path.max_abs_curvature  # type: ignore[union-attr]
+    assert max_c == pytest.approx(0.25, rel=0.05)
+    before = world.core.settings
+    reply = world.ask(cmd="geometry", ts=-4.5, ty=0.0)
+    assert error_code(reply) == "h5_violated"
+    assert reply["error"]["details"]["reach"] == pytest.approx(4.5)
+    assert reply["error"]["details"]["min_radius"] == pytest.approx(1.0 / max_c)
+    assert "H5 violated" in reply["error"]["message"]
+    assert world.core.settings is before
+    assert world.core.controller.settings is before  # type: ignore[union-attr]
+    # Just inside the smallest radius is fine.
+    reply = world.ask(cmd="geometry", ts=-(1.0 / max_c) + 0.05, ty=0.0)
+    assert reply["ok"]
+    assert reply["h5"]["ok"] is True
+
+
+def test_geometry_without_a_path_skips_h5(tmp_path: FilePath) -> None:
+    config = make_config(tmp_path)
+    core = ControlCore(config, load_protocol(config.can.dbc), None)
+    handler = ControlHandler(core, PRESETS, state_store=None, path_loader=load_path)
+    reply = json.loads(handler.handle_line(b'{"cmd":"geometry","ts":-15,"ty":3}', 0.0))
+    assert reply["ok"]
+    assert reply["h5"] is None
+    assert reply["tool_error"] is None
+    assert reply["persisted"] is False
+    status = json.loads(handler.handle_line(b'{"cmd":"status"}', 0.0))
+    assert status["path"] is None
+
+
+def test_change_while_engaged_is_allowed_and_explained(tmp_path: FilePath) -> None:
+    world = World(tmp_path, lateral=0.4).engaged()
+    reply = world.ask(cmd="geometry", preset="inter-row-hoe")
+    assert reply["ok"], reply
+    tool = reply["tool_error"]
+    assert tool["y_t_old"] == pytest.approx(0.4 - 0.5, abs=3e-3)
+    assert tool["y_t_new"] == pytest.approx(0.4, abs=3e-3)
+    assert "steers the implement back onto the path" in tool["effect"]
+    world.run(PERIOD)
+    assert world.core.mode is Mode.ENGAGED
+    result = world.core.last_output.result  # type: ignore[union-attr]
+    assert result is not None
+    assert result.tool_lateral == pytest.approx(0.4, abs=3e-3)
+
+
+def test_change_that_would_trip_the_tool_fault_is_refused_while_engaged(
+    tmp_path: FilePath,
+) -> None:
+    world = World(tmp_path, lateral=0.4).engaged()
+    before = world.core.settings
+    reply = world.ask(cmd="geometry", preset="side-mower")  # Ty -1.6: y_T = 0.4 - 1.6
+    assert error_code(reply) == "would_fault"
+    preview = reply["error"]["details"]["tool_error"]
+    assert preview["y_t_new"] == pytest.approx(0.4 + 0.4 * 0.0 - 1.6, abs=3e-3)
+    assert world.core.settings is before
+    world.run(0.1)
+    assert world.core.mode is Mode.ENGAGED
+    # Not engaged, the same change is accepted (nothing is commanded).
+    assert world.ask(cmd="disengage")["ok"]
+    assert world.ask(cmd="geometry", preset="side-mower")["ok"]
+
+
+def test_presets_command_lists_h5_per_path(tmp_path: FilePath) -> None:
+    world = World(tmp_path, path=curved_path(2.0))
+    reply = world.ask(cmd="presets")
+    by_name = {p["name"]: p for p in reply["presets"]}
+    assert set(by_name) == set(PRESETS)
+    assert reply["active"] == "rear-weeder"
+    # Smallest radius ~2 m: the 2.55 m weeder violates H5, the 1.6 m hoe does not.
+    assert by_name["rear-weeder"]["h5_ok"] is False
+    assert by_name["inter-row-hoe"]["h5_ok"] is True
+    assert by_name["rear-weeder"]["ts"] == -2.5
+
+
+# --------------------------------------------------------------------------------------------
+# path
+
+
+def write_csv_path(file: FilePath, xs: np.ndarray[Any, Any], ys: np.ndarray[Any, Any]) -> None:
+    rows = "\n".join(f"{x:.4f},{y:.4f}" for x, y in zip(xs, ys, strict=True))
+    file.write_text(
+        f"# datum: {DATUM.latitude_deg}, {DATUM.longitude_deg}, {DATUM.height_m}\nx,y\n{rows}\n"
+    )
+
+
+def test_path_load_from_a_real_file(tmp_path: FilePath) -> None:
+    file = tmp_path / "row.csv"
+    xs = np.linspace(0.0, 80.0, 161)
+    write_csv_path(file, xs, np.full_like(xs, 2.0))
+    world = World(tmp_path)
+    world.handler.path_loader = lambda name: load_path(name, smoothing_length=0.0)
+    old_controller = world.core.controller
+    reply = world.ask(cmd="path", file=str(file))
+    assert reply["ok"], reply
+    assert reply["path"]["length"] == pytest.approx(80.0, abs=0.01)
+    assert reply["path"]["h5_ok"] is True
+    assert world.core.controller is not old_controller
+    assert world.core.controller.path.length == pytest.approx(80.0, abs=0.01)  # type: ignore[union-attr]
+    # The missing file and the relative name are refused, and the new path stays.
+    current = world.core.controller
+    assert error_code(world.ask(cmd="path", file=str(tmp_path / "none.csv"))) == "path_invalid"
+    assert error_code(world.ask(cmd="path", file="row.csv")) == "bad_request"
+    assert world.core.controller is current
+
+
+def test_path_refused_while_engaged(tmp_path: FilePath) -> None:
+    world = World(tmp_path, paths={"/p/other": straight_path("other")}).engaged()
+    controller = world.core.controller
+    reply = world.ask(cmd="path", file="/p/other")
+    assert error_code(reply) == "not_while_engaged"
+    assert world.core.controller is controller
+    assert world.ask(cmd="disengage")["ok"]
+    reply = world.ask(cmd="path", file="/p/other")
+    assert reply["ok"]
+    assert reply["path"]["name"] == "other"
+
+
+def test_path_without_datum_or_violating_h5_is_refused(tmp_path: FilePath) -> None:
+    local = Path.from_enu(np.array([[0.0, 0.0], [50.0, 0.0]]), smoothing_length=0.0)
+    world = World(tmp_path, paths={"/p/local": local, "/p/tight": curved_path(2.0)})
+    controller = world.core.controller
+    assert error_code(world.ask(cmd="path", file="/p/local")) == "path_invalid"
+    reply = world.ask(cmd="path", file="/p/tight")
+    assert error_code(reply) == "h5_violated"  # the 2.55 m weeder on a ~2 m radius
+    assert world.core.controller is controller
+    assert error_code(world.ask(cmd="path", file=7)) == "bad_request"
+
+
+# --------------------------------------------------------------------------------------------
+# persistence
+
+
+def test_accepted_changes_are_saved_and_restored(tmp_path: FilePath) -> None:
+    store = StateStore(tmp_path / "state.json")
+    world = World(tmp_path, state_store=store)
+    assert world.ask(cmd="geometry", preset="front-hoe")["persisted"] is True
+    assert world.ask(cmd="law", law="desired-deviation")["persisted"] is True
+    assert world.ask(cmd="gains", kp=0.2, kd=0.9)["persisted"] is True
+    saved = StateStore(tmp_path / "state.json").load()
+    assert saved is not None
+    assert saved.implement == PRESETS["front-hoe"]
+    assert saved.law is LawName.DESIRED_DEVIATION
+    assert saved.gains == world.core.settings.gains
+    # A restart: a fresh core from the same configuration, then restore().
+    fresh = World(tmp_path, state_store=StateStore(tmp_path / "state.json"))
+    assert fresh.core.settings.implement.name == "rear-weeder"
+    outcome = fresh.handler.restore()
+    assert outcome.applied, outcome.message
+    assert fresh.core.settings == world.core.settings
+
+
+def test_restore_keeps_configured_geometry_when_saved_one_violates_h5(tmp_path: FilePath) -> None:
+    store = StateStore(tmp_path / "state.json")
+    world = World(tmp_path, state_store=store)
+    assert world.ask(cmd="geometry", ts=-6.0, ty=0.0)["ok"]  # fine on a straight
+    assert world.ask(cmd="law", law="classical")["ok"]
+    fresh = World(tmp_path, state_store=StateStore(tmp_path / "state.json"), path=curved_path(4.0))
+    outcome = fresh.handler.restore()
+    assert outcome.applied
+    assert "H5 violated" in outcome.message
+    assert fresh.core.settings.law is LawName.CLASSICAL
+    assert fresh.core.settings.implement.name == "rear-weeder"
+
+
+def test_restore_without_or_with_a_corrupt_state(tmp_path: FilePath) -> None:
+    assert not World(tmp_path).handler.restore().applied
+    file = tmp_path / "state.json"
+    world = World(tmp_path, state_store=StateStore(file))
+    before = world.core.settings
+    outcome = world.handler.restore()
+    assert not outcome.applied
+    assert "no saved state" in outcome.message
+    file.write_text('{"format": "implementd-state", "version": 1, "law": ')
+    outcome = world.handler.restore()
+    assert not outcome.applied
+    assert "JSON" in outcome.message
+    assert world.core.settings is before
+    assert world.ask(cmd="status")["state"]["problem"] == outcome.message
+
+
+def test_failed_save_still_applies_and_warns(tmp_path: FilePath) -> None:
+    store = StateStore(tmp_path / "missing-dir" / "state.json")
+    world = World(tmp_path, state_store=store)
+    reply = world.ask(cmd="geometry", preset="front-hoe")
+    assert reply["ok"]
+    assert reply["persisted"] is False
+    assert "not survive a restart" in reply["warning"]
+    assert world.core.settings.implement == PRESETS["front-hoe"]
+    assert world.ask(cmd="status")["state"]["problem"].endswith("No such file or directory")
+
+
+# --------------------------------------------------------------------------------------------
+# framing and malformed input
+
+
+@pytest.mark.parametrize(
+    ("line", "code"),
+    [
+        (b"", "bad_json"),
+        (b"   \r\n", "bad_json"),
+        (b"hello\n", "bad_json"),
+        (b"\xff\xfe{}\n", "bad_json"),
+        (b'{"cmd": "status"\n', "bad_json"),
+        (b'{"cmd": "gains", "k_y": NaN}\n', "bad_json"),
+        (b'{"cmd": "gains", "k_y": Infinity}\n', "bad_json"),
+        (b'{"cmd": "status", "cmd": "engage"}\n', "bad_json"),
+        (b"[" * 60_000 + b"\n", "bad_json"),
+        (b"[]\n", "bad_request"),
+        (b'"status"\n', "bad_request"),
+        (b"{}\n", "bad_request"),
+        (b'{"cmd": 1}\n', "bad_request"),
+        (b'{"cmd": "status", "verbose": true}\n', "bad_request"),
+        (b'{"id": true, "cmd": "status"}\n', "bad_request"),
+        (b'{"id": 1.5, "cmd": "status"}\n', "bad_request"),
+        (b'{"id": 99999999999999999999, "cmd": "status"}\n', "bad_request"),
+        (b'{"id": "' + b"x" * 200 + b'", "cmd": "status"}\n', "bad_request"),
+        (b'{"id": 1, "cmd": "reboot"}\n', "unknown_command"),
+        (b'{"cmd": "status", "x": ' + b"9" * 5000 + b"}\n", "bad_json"),
+        (b" " * (MAX_LINE_BYTES + 1), "line_too_long"),
+        (b'{"cmd": "status", "pad": "' + b"x" * (1 << 20) + b'"}\n', "line_too_long"),
+    ],
+)
+def test_malformed_requests_get_an_error_code(tmp_path: FilePath, line: bytes, code: str) -> None:
+    world = World(tmp_path)
+    before = world.core.settings
+    reply = world.send(line)
+    assert error_code(reply) == code
+    assert world.core.settings is before
+
+
+def test_ids_are_echoed(tmp_path: FilePath) -> None:
+    world = World(tmp_path)
+    assert world.send(b'{"id": "abc", "cmd": "status"}')["id"] == "abc"
+    assert world.send(b'{"id": null, "cmd": "status"}')["id"] is None
+    assert world.send(b'{"cmd": "status"}\r\n')["id"] is None
+    assert world.send(b'{"id": -3, "cmd": "nope"}')["id"] == -3
+
+
+json_scalars = (
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=20)
+)
+json_values = st.recursive(
+    json_scalars,
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+FIELD_NAMES = ["law", "k_y", "k_theta", "kp", "kd", "match_classical", "ts", "ty", "name"]
+FIELD_NAMES += ["description", "preset", "file", "id", "extra"]
+requests = st.fixed_dictionaries(
+    {"cmd": st.sampled_from(["status", "law", "gains", "geometry", "presets", "path", "x"])},
+    optional={
+        name: json_values | st.sampled_from([0.3, -2.5, -4.5, "classical", "front-hoe", "/p/curve"])
+        for name in FIELD_NAMES
+    },
+)
+
+
+def check_reply(raw: bytes) -> dict[str, Any]:
+    assert raw.endswith(b"\n")
+    assert raw.count(b"\n") == 1
+    reply: dict[str, Any] = json.loads(raw, parse_constant=lambda c: pytest.fail(c))
+    assert isinstance(reply["ok"], bool)
+    if not reply["ok"]:
+        assert reply["error"]["code"] in CODES
+        assert isinstance(reply["error"]["message"], str)
+    return reply
+
+
+def test_fuzz_arbitrary_bytes_never_raise(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+
+    @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(st.binary(max_size=300))
+    def check(line: bytes) -> None:
+        before = world.core.settings
+        reply = check_reply(world.handler.handle_line(line, world.now))
+        if not reply["ok"]:
+            assert world.core.settings is before
+
+    check()
+
+
+def test_fuzz_structured_requests_are_atomic(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    world.paths["/p/curve"] = curved_path(4.0)
+
+    @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(requests)
+    def check(request: dict[str, Any]) -> None:
+        before = world.core.settings
+        reply = check_reply(world.handler.handle_line(json.dumps(request).encode(), world.now))
+        if not reply["ok"]:
+            assert world.core.settings is before
+        settings_now = world.core.settings
+        # Whatever was accepted is in range and, with a path, satisfies H5.
+        assert abs(settings_now.implement.ts) <= 20.0
+        assert abs(settings_now.implement.ty) <= 20.0
+        assert world.core.controller is not None
+        assert world.core.controller.h5_ok()
+
+    check()
+
+
+def test_a_raising_core_gives_internal_error(tmp_path: FilePath) -> None:
+    world = World(tmp_path)
+
+    class Broken(ControlCore):
+        @property
+        def mode(self) -> Mode:
+            raise RuntimeError("boom")
+
+    world.core.__class__ = Broken
+    reply = world.send(b'{"id": 4, "cmd": "status"}')
+    assert error_code(reply) == "internal_error"
+    assert "boom" in reply["error"]["message"]
+    assert reply["id"] == 4
+
+
+def test_replacing_settings_outside_keeps_handler_consistent(tmp_path: FilePath) -> None:
+    # The daemon may restore settings at start: the handler always reads the core's.
+    world = World(tmp_path)
+    world.core.apply_settings(replace(world.core.settings, law=LawName.LINE_SHIFT))
+    assert world.ask(cmd="status")["law"] == "line-shift"
