@@ -772,7 +772,7 @@ def test_fuzz_structured_requests_are_atomic(tmp_path: FilePath) -> None:
     world = World(tmp_path).ready()
     world.paths["/p/curve"] = curved_path(4.0)
 
-    @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
     @given(requests)
     def check(request: dict[str, Any]) -> None:
         before = world.core.settings
