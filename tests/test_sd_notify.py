@@ -440,3 +440,84 @@ def test_close_makes_later_calls_noops(path_server: tuple[socket.socket, Path]) 
     assert notifier.stopping() is False
     notifier.close()  # idempotent
     assert _drain(server) == [b"READY=1\n"]
+
+
+# -- the real control loop ---------------------------------------------------------------------
+
+
+@pytest.mark.integration
+def test_paced_by_the_daemon_control_loop(tmp_path: Path) -> None:
+    """The wiring the daemon uses: READY from on_ready, WATCHDOG from each tick, STOPPING.
+
+    Runs the real Daemon (python-can's virtual bus, a pty for GNSS) for ~1.5 s with a 0.4 s
+    watchdog; one tick blocks the loop for 0.6 s, as a hang would, and the pings must stop for
+    longer than the timeout there -- which is what lets systemd restart a hung daemon.
+    """
+    import asyncio
+    import pty
+
+    from implementd.config import load_config
+    from implementd.daemon import Daemon
+
+    root = Path(__file__).resolve().parents[1]
+    master, slave = pty.openpty()
+    try:
+        text = (root / "config" / "implementd.toml").read_text()
+        text = text.replace('interface = "socketcan"', 'interface = "virtual"')
+        text = text.replace('"../dbc/implementd.dbc"', f'"{root / "dbc" / "implementd.dbc"}"')
+        text = text.replace('"/dev/ttyUSB0"', f'"{os.ttyname(slave)}"')
+        config_file = tmp_path / "implementd.toml"
+        config_file.write_text(text)
+        server = _server(str(tmp_path / "notify"))
+        server.setblocking(False)
+        notifier = SdNotifier(parse_notify_socket(str(tmp_path / "notify")), watchdog_usec=400_000)
+        daemon = Daemon(load_config(config_file))
+        received: list[tuple[float, bytes]] = []
+        hung = False
+
+        def collect() -> None:
+            while True:
+                try:
+                    received.append((time.monotonic(), server.recv(4096)))
+                except BlockingIOError:
+                    return
+
+        def on_tick(_: object) -> None:
+            nonlocal hung
+            notifier.watchdog_tick(daemon.clock())
+            collect()
+            if not hung and daemon.stats.ticks == 25:
+                hung = True
+                time.sleep(0.6)  # the loop is stuck: no tick, so no ping
+
+        daemon.on_ready(lambda: notifier.ready(status=f"mode={daemon.core.mode.value}"))
+        daemon.on_tick(on_tick)
+
+        async def main() -> None:
+            async def stop_later() -> None:
+                await asyncio.sleep(1.5)
+                notifier.stopping()
+                daemon.stop()
+
+            stopper = asyncio.create_task(stop_later())
+            await daemon.run()
+            await stopper
+
+        asyncio.run(main())
+        collect()
+        server.close()
+    finally:
+        os.close(master)
+        os.close(slave)
+    payloads = [payload for _, payload in received]
+    assert payloads[0] == b"READY=1\nSTATUS=mode=standby\n"
+    assert payloads[-1] == b"STOPPING=1\n"
+    pings = [at for at, payload in received if payload == b"WATCHDOG=1\n"]
+    assert payloads[1:-1] == [b"WATCHDOG=1\n"] * len(pings)
+    gaps = [b - a for a, b in itertools.pairwise(pings)]
+    assert len(pings) >= 4
+    # Paced: never faster than half the timeout (minus receive-timestamp jitter) ...
+    assert min(gaps) >= 0.2 - 0.02
+    # ... and the hang shows as a silence longer than the 0.4 s timeout, the only one.
+    assert sum(gap > 0.4 for gap in gaps) == 1
+    assert notifier.stats.failed == 0
