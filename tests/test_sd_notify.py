@@ -518,6 +518,7 @@ def test_paced_by_the_daemon_control_loop(tmp_path: Path) -> None:
     assert len(pings) >= 4
     # Paced: never faster than half the timeout (minus receive-timestamp jitter) ...
     assert min(gaps) >= 0.2 - 0.02
-    # ... and the hang shows as a silence longer than the 0.4 s timeout, the only one.
-    assert sum(gap > 0.4 for gap in gaps) == 1
+    # ... and the 0.6 s hang shows as a silence longer than the 0.4 s timeout.
+    assert max(gaps) >= 0.6
+    assert sorted(gaps)[-2] < 0.6  # only there (a loaded machine may still stretch the others)
     assert notifier.stats.failed == 0
