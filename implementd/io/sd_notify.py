@@ -41,9 +41,10 @@ the caller. Not thread-safe: call it from the event loop's thread only.
 Why not a library: ``sdnotify`` (PyPI) had its last release in 2017 and swallows every error
 without a count; ``systemd-python`` and ``cysystemd`` wrap libsystemd and need its headers and a
 C toolchain to build (neither is among the project's dependencies); the small pure-Python
-packages (``sd-notify``, ``systemd-watchdog``) are single-maintainer projects without abstract
-socket or ``WATCHDOG_PID`` handling worth a dependency. The protocol is one ``sendto`` per
-message, documented in sd_notify(3), so it is implemented here.
+packages (``sd-notify``, ``systemd-watchdog``) are single-maintainer projects whose pacing and
+error handling would still need wrapping to fit a control loop. Any of them would be a new
+dependency for what sd_notify(3) documents as one ``sendto`` per message, so it is implemented
+here.
 """
 
 from __future__ import annotations
