@@ -14,7 +14,9 @@ loop next to the control loop, so it must never hold the loop for long nor let a
   instant between bind and chmod).
 * **Per client**: lines are read with ``readuntil(b"\\n")`` under a ``limit`` of
   ``max_line_bytes`` (so a client can make the daemon buffer at most about twice that); a longer
-  line gets a ``line_too_long`` reply and the connection is closed. Each wait for a line is
+  line gets a ``line_too_long`` reply and the connection is closed (after dropping, for at most
+  a second, what the client is still sending: closing a Unix socket with unread input resets it
+  and the client could lose the reply). Each wait for a line is
   bounded by ``idle_timeout`` (a client that connects and says nothing is told
   ``idle_timeout`` and closed); each reply is written and drained within ``write_timeout`` (a
   client that never reads is dropped instead of buffering replies forever). After every request
@@ -51,6 +53,11 @@ from implementd.errors import ConfigError
 
 DEFAULT_SOCKET = Path("/run/implementd/control.sock")
 _PROBE_TIMEOUT = 1.0
+# Before closing on an error, unread input is read and dropped for a moment: closing a Unix
+# socket with unread data resets the connection, and the client could lose the error reply.
+_LINGER_TOTAL = 1.0
+_LINGER_QUIET = 0.1
+_LINGER_MAX_BYTES = 16 * 1024 * 1024
 
 
 class LineHandler(Protocol):
@@ -239,6 +246,7 @@ class ControlServer:
                         f"at most {self.settings.max_clients} control clients at once",
                     ),
                 )
+                await self._linger(reader)
                 return
             await self._serve(reader, writer)
         except (ConnectionError, TimeoutError):
@@ -274,6 +282,7 @@ class ControlServer:
                         f"request line longer than {settings.max_line_bytes} bytes; closing",
                     ),
                 )
+                await self._linger(reader)
                 return
             except asyncio.IncompleteReadError as eof:
                 line, final = eof.partial, True
@@ -283,6 +292,24 @@ class ControlServer:
             if final:
                 return
             await asyncio.sleep(0)  # let the control loop's timers run between requests
+
+    async def _linger(self, reader: asyncio.StreamReader) -> None:
+        """Drop what the client is still sending (bounded) so that the close is not a reset."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + _LINGER_TOTAL
+        dropped = 0
+        while dropped < _LINGER_MAX_BYTES:
+            remaining = deadline - loop.time()
+            if remaining <= 0.0:
+                return
+            try:
+                async with asyncio.timeout(min(_LINGER_QUIET, remaining)):
+                    chunk = await reader.read(65536)
+            except TimeoutError:
+                return
+            if not chunk:
+                return
+            dropped += len(chunk)
 
     def _handle(self, line: bytes) -> bytes:
         try:

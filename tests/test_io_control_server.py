@@ -1,0 +1,396 @@
+"""The control server over a real Unix socket: framing, limits, timeouts, lifecycle."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import json
+import os
+import shutil
+import socket
+import stat
+import tempfile
+import time
+from collections.abc import Awaitable, Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from test_control import World
+
+from implementd.errors import ConfigError
+from implementd.io.control_server import ControlServer, ControlServerSettings
+
+
+@pytest.fixture
+def sock_dir() -> Iterator[Path]:
+    # pytest's tmp_path can exceed the 107-byte AF_UNIX limit; keep this one short.
+    folder = Path(tempfile.mkdtemp(prefix="ictl", dir="/tmp"))
+    yield folder
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+def run(coro: Awaitable[None]) -> None:
+    asyncio.run(asyncio.wait_for(coro, 30.0))  # type: ignore[arg-type]
+
+
+async def read_reply(reader: asyncio.StreamReader, timeout: float = 5.0) -> dict[str, Any]:
+    line = await asyncio.wait_for(reader.readline(), timeout)
+    assert line.endswith(b"\n"), line[:100]
+    reply: dict[str, Any] = json.loads(line)
+    return reply
+
+
+async def expect_eof(reader: asyncio.StreamReader, timeout: float = 5.0) -> None:
+    assert await asyncio.wait_for(reader.read(), timeout) == b""
+
+
+def server_for(world: World, path: Path, **overrides: Any) -> ControlServer:
+    settings = ControlServerSettings(path=path, **overrides)
+    return ControlServer(world.handler, settings, clock=lambda: world.now)
+
+
+def test_serves_requests_in_order_with_mode_0660(tmp_path: Path, sock_dir: Path) -> None:
+    world = World(tmp_path).ready()
+    path = sock_dir / "control.sock"
+
+    async def main() -> None:
+        async with server_for(world, path) as server:
+            info = os.stat(path)
+            assert stat.S_ISSOCK(info.st_mode)
+            assert stat.S_IMODE(info.st_mode) == 0o660
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            # Pipelined: three requests in one write, three replies in order.
+            writer.write(
+                b'{"id": 1, "cmd": "status"}\n'
+                b'{"id": 2, "cmd": "law", "law": "classical"}\n'
+                b"\n"
+                b'{"id": 3, "cmd": "nope"}\r\n'
+            )
+            await writer.drain()
+            first, second, third = [await read_reply(reader) for _ in range(3)]
+            assert (first["id"], first["ok"], first["mode"]) == (1, True, "ready")
+            assert (second["id"], second["ok"]) == (2, True)
+            assert (third["id"], third["error"]["code"]) == (3, "unknown_command")
+            assert world.core.settings.law.value == "classical"
+            assert server.clients == 1
+            writer.close()
+        assert not path.exists()  # closing removes the socket file
+
+    run(main())
+
+
+def test_close_disconnects_clients(tmp_path: Path, sock_dir: Path) -> None:
+    world = World(tmp_path)
+    path = sock_dir / "c.sock"
+
+    async def main() -> None:
+        server = server_for(world, path)
+        await server.start()
+        reader, writer = await asyncio.open_unix_connection(str(path))
+        writer.write(b'{"cmd": "status"}\n')
+        assert (await read_reply(reader))["ok"]
+        await server.close()
+        await expect_eof(reader)
+        assert server.clients == 0
+        assert not path.exists()
+        with pytest.raises((ConnectionRefusedError, FileNotFoundError)):
+            await asyncio.open_unix_connection(str(path))
+        writer.close()
+
+    run(main())
+
+
+def test_stale_socket_file_is_replaced(tmp_path: Path, sock_dir: Path) -> None:
+    path = sock_dir / "s.sock"
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stale.bind(str(path))  # a crashed daemon: bound, never listening, file left behind
+    stale.close()
+    assert path.exists()
+    world = World(tmp_path)
+
+    async def main() -> None:
+        async with server_for(world, path):
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            writer.write(b'{"cmd": "status"}\n')
+            assert (await read_reply(reader))["ok"]
+            writer.close()
+
+    run(main())
+
+
+def test_refuses_to_start_when_another_daemon_listens(tmp_path: Path, sock_dir: Path) -> None:
+    path = sock_dir / "busy.sock"
+    world = World(tmp_path)
+
+    async def main() -> None:
+        async with server_for(world, path):
+            second = server_for(World(tmp_path), path)
+            with pytest.raises(ConfigError, match="already listening") as info:
+                await second.start()
+            assert info.value.key == "control.socket"
+            # The first one is untouched and still serves.
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            writer.write(b'{"cmd": "status"}\n')
+            assert (await read_reply(reader))["ok"]
+            writer.close()
+            await second.close()  # never started: nothing to remove
+            assert path.exists()
+
+    run(main())
+
+
+def test_refuses_a_non_socket_path_and_a_missing_directory(tmp_path: Path, sock_dir: Path) -> None:
+    regular = sock_dir / "file.sock"
+    regular.write_text("important")
+    world = World(tmp_path)
+
+    async def main() -> None:
+        with pytest.raises(ConfigError, match="not a socket"):
+            await server_for(world, regular).start()
+        with pytest.raises(ConfigError, match="does not exist"):
+            await server_for(world, sock_dir / "nope" / "c.sock").start()
+
+    run(main())
+    assert regular.read_text() == "important"
+
+
+def test_settings_are_validated(sock_dir: Path) -> None:
+    with pytest.raises(ConfigError, match="107 bytes"):
+        ControlServerSettings(path=sock_dir / ("x" * 120))
+    with pytest.raises(ConfigError, match="idle_timeout"):
+        ControlServerSettings(idle_timeout=0.0)
+    with pytest.raises(ConfigError, match="max_clients"):
+        ControlServerSettings(max_clients=0)
+
+
+async def ticker(period: float, ticks: list[float], stop: asyncio.Event) -> None:
+    """Stands in for the control loop: records when each tick ran."""
+    while not stop.is_set():
+        ticks.append(time.monotonic())
+        await asyncio.sleep(period)
+
+
+def test_garbage_flood_gets_error_replies_and_does_not_stall_the_loop(
+    tmp_path: Path, sock_dir: Path
+) -> None:
+    world = World(tmp_path)
+    path = sock_dir / "g.sock"
+    rng = __import__("random").Random(7)
+    # Many short lines: the most requests per byte the server buffers (64 KiB limit).
+    lines = [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 40))) for _ in range(10000)]
+    lines = [line.replace(b"\n", b"") + b"\n" for line in lines]
+    lines = [line for line in lines if line.strip()]
+
+    async def main() -> None:
+        ticks: list[float] = []
+        stop = asyncio.Event()
+        async with server_for(world, path):
+            loop_task = asyncio.create_task(ticker(0.005, ticks, stop))
+            reader, writer = await asyncio.open_unix_connection(str(path), limit=1 << 20)
+
+            async def flood() -> None:
+                writer.write(b"".join(lines) + b'{"id": "last", "cmd": "status"}\n')
+                await writer.drain()
+
+            flooding = asyncio.create_task(flood())
+            started = time.monotonic()
+            replies = [await read_reply(reader) for _ in range(len(lines) + 1)]
+            ended = time.monotonic()
+            await flooding
+            stop.set()
+            await loop_task
+            writer.close()
+        assert all(reply["ok"] is False for reply in replies[:-1])
+        assert {reply["error"]["code"] for reply in replies[:-1]} <= {"bad_json", "bad_request"}
+        assert replies[-1]["id"] == "last"
+        assert replies[-1]["ok"]
+        during = [t for t in ticks if started <= t <= ended]
+        gaps = [b - a for a, b in itertools.pairwise(during)]
+        assert len(during) >= 2
+        # The "control loop" (5 ms timer) kept running during the flood: the server yields after
+        # each request. Without that, a buffer full of short lines is one ~0.1-0.2 s burst.
+        assert max(gaps) < 0.05, max(gaps)
+
+    run(main())
+
+
+def test_silent_client_is_timed_out_without_disturbing_others(
+    tmp_path: Path, sock_dir: Path
+) -> None:
+    world = World(tmp_path)
+    path = sock_dir / "t.sock"
+
+    async def main() -> None:
+        async with server_for(world, path, idle_timeout=0.3) as server:
+            silent_reader, silent_writer = await asyncio.open_unix_connection(str(path))
+            talker_reader, talker_writer = await asyncio.open_unix_connection(str(path))
+            start = time.monotonic()
+            for _ in range(4):  # a client that talks every 0.1 s is never timed out
+                talker_writer.write(b'{"cmd": "status"}\n')
+                assert (await read_reply(talker_reader))["ok"]
+                await asyncio.sleep(0.1)
+            reply = await read_reply(silent_reader)
+            waited = time.monotonic() - start
+            assert reply["error"]["code"] == "idle_timeout"
+            assert 0.25 <= waited < 2.0
+            await expect_eof(silent_reader)
+            talker_writer.write(b'{"cmd": "status"}\n')
+            assert (await read_reply(talker_reader))["ok"]
+            assert server.stats["idle_timeouts"] == 1
+            silent_writer.close()
+            talker_writer.close()
+
+    run(main())
+
+
+@pytest.mark.parametrize("newline", [True, False])
+def test_a_1_mb_line_is_refused_and_closed(tmp_path: Path, sock_dir: Path, newline: bool) -> None:
+    world = World(tmp_path)
+    path = sock_dir / "l.sock"
+
+    async def main() -> None:
+        async with server_for(world, path) as server:
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            big = b'{"cmd": "status", "pad": "' + b"x" * (1 << 20) + b'"}'
+            writer.write(big + (b"\n" if newline else b""))
+            with contextlib.suppress(ConnectionError):
+                await writer.drain()
+            reply = await read_reply(reader)
+            assert reply["error"]["code"] == "line_too_long"
+            await expect_eof(reader)
+            writer.close()
+            assert server.stats["lines_too_long"] == 1
+            # The server still serves others.
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            writer.write(b'{"cmd": "status"}\n')
+            assert (await read_reply(reader))["ok"]
+            writer.close()
+
+    run(main())
+
+
+def test_a_line_just_under_the_limit_is_answered(tmp_path: Path, sock_dir: Path) -> None:
+    world = World(tmp_path)
+    path = sock_dir / "u.sock"
+
+    async def main() -> None:
+        async with server_for(world, path, max_line_bytes=4096):
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            head = b'{"id": 1, "cmd": "status", "pad": "'
+            line = head + b"x" * (4000 - len(head)) + b'"}\n'
+            writer.write(line)
+            reply = await read_reply(reader)
+            assert reply["error"]["code"] == "bad_request"  # unknown field, but answered
+            assert "pad" in reply["error"]["message"]
+            writer.close()
+
+    run(main())
+
+
+def test_client_limit(tmp_path: Path, sock_dir: Path) -> None:
+    world = World(tmp_path)
+    path = sock_dir / "m.sock"
+
+    async def main() -> None:
+        async with server_for(world, path, max_clients=2) as server:
+            clients = [await asyncio.open_unix_connection(str(path)) for _ in range(2)]
+            for reader, writer in clients:  # make sure both are being served
+                writer.write(b'{"cmd": "status"}\n')
+                assert (await read_reply(reader))["ok"]
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            reply = await read_reply(reader)
+            assert reply["error"]["code"] == "too_many_clients"
+            await expect_eof(reader)
+            writer.close()
+            clients[0][1].close()
+            await expect_eof(clients[0][0])
+            for _ in range(100):
+                if server.clients < 2:
+                    break
+                await asyncio.sleep(0.01)
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            writer.write(b'{"cmd": "status"}\n')
+            assert (await read_reply(reader))["ok"]
+            writer.close()
+            clients[1][1].close()
+
+    run(main())
+
+
+def test_final_line_without_newline_is_answered(tmp_path: Path, sock_dir: Path) -> None:
+    world = World(tmp_path)
+    path = sock_dir / "f.sock"
+
+    async def main() -> None:
+        async with server_for(world, path):
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            writer.write(b'{"id": 9, "cmd": "status"}')
+            writer.write_eof()
+            reply = await read_reply(reader)
+            assert (reply["id"], reply["ok"]) == (9, True)
+            await expect_eof(reader)
+            writer.close()
+
+    run(main())
+
+
+def test_a_client_that_never_reads_is_dropped(tmp_path: Path, sock_dir: Path) -> None:
+    world = World(tmp_path).ready()
+    path = sock_dir / "r.sock"
+
+    async def main() -> None:
+        async with server_for(world, path, write_timeout=0.2) as server:
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            sock.connect(str(path))
+            sock.setblocking(False)
+            request = b'{"cmd": "status"}\n' * 50
+            deadline = time.monotonic() + 10.0
+            while server.stats["dropped"] == 0 and time.monotonic() < deadline:
+                with contextlib.suppress(BlockingIOError, ConnectionError):
+                    sock.send(request)
+                await asyncio.sleep(0.01)
+            assert server.stats["dropped"] == 1
+            sock.close()
+            for _ in range(100):
+                if server.clients == 0:
+                    break
+                await asyncio.sleep(0.01)
+            assert server.clients == 0
+
+    run(main())
+
+
+class Raising:
+    def handle_line(self, line: bytes, now: float) -> bytes:
+        raise RuntimeError("handler bug")
+
+
+class NoNewline:
+    def handle_line(self, line: bytes, now: float) -> bytes:
+        return b'{"ok": true}'
+
+
+@pytest.mark.parametrize(
+    ("handler", "check"),
+    [
+        (Raising(), lambda reply: reply["error"]["code"] == "internal_error"),
+        (NoNewline(), lambda reply: reply == {"ok": True}),
+    ],
+)
+def test_handler_faults_are_contained(
+    sock_dir: Path, handler: Any, check: Callable[[dict[str, Any]], bool]
+) -> None:
+    path = sock_dir / "h.sock"
+
+    async def main() -> None:
+        async with ControlServer(handler, ControlServerSettings(path=path)):
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            for _ in range(2):
+                writer.write(b'{"cmd": "status"}\n')
+                assert check(await read_reply(reader))
+            writer.close()
+
+    run(main())
