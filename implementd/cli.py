@@ -31,6 +31,12 @@ def _law_names() -> list[str]:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
+    if args.live:
+        return _cmd_sim_live(args)
+    return _cmd_sim_offline(args)
+
+
+def _cmd_sim_offline(args: argparse.Namespace) -> int:
     from implementd.geometry import ImplementGeometry
     from implementd.laws import LawName
     from implementd.sim.offline import error_stats, simulate, tool_errors
@@ -81,6 +87,110 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             print(f"  telemetry: {out}")
     print("|y_T| in metres (exact projection of the implement point onto the path)")
     return 0
+
+
+def _pick_run(scenario_file: str, law_name: str | None) -> tuple[object, object]:
+    from implementd.laws import LawName
+    from implementd.sim.scenario import Run, load_scenario
+
+    scenario = load_scenario(scenario_file)
+    run = scenario.runs[0]
+    if law_name is not None:
+        law = LawName(law_name)
+        run = next((r for r in scenario.runs if r.law is law), Run(law, run.implement))
+    return scenario, run
+
+
+def _cmd_sim_live(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from implementd.logs import configure_logging
+    from implementd.sim.live import LiveSettings, LiveVehicle
+    from implementd.sim.scenario import Run, Scenario
+
+    configure_logging(level="info")
+    scenario, run = _pick_run(args.scenario, args.law)
+    assert isinstance(scenario, Scenario) and isinstance(run, Run)
+    vehicle = LiveVehicle(
+        scenario,
+        run,
+        LiveSettings(
+            serial_link=Path(args.serial_link),
+            can_interface=args.can_interface,
+            can_channel=args.can_channel,
+            speed=args.speed,
+        ),
+    )
+    report = asyncio.run(vehicle.run(duration=args.duration))
+    stats = report.tool_error
+    print(
+        f"stop: {report.stop_reason}; {report.duration:.1f} s; |y_T| median {stats.median:.3f} "
+        f"p95 {stats.p95:.3f} max {stats.max:.3f} m; set-points enabled {report.setpoints_enabled}, "
+        f"disabled {report.setpoints_disabled}, rejected {report.setpoints_rejected}"
+    )
+    if args.out is not None:
+        from implementd.telemetry import write_telemetry
+
+        write_telemetry(
+            Path(args.out), report.rows, {"label": f"live {run.law.value}", "law": run.law.value}
+        )
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    import asyncio
+    import tempfile
+
+    from implementd.sim.demo import run_demo, structlog_quiet
+    from implementd.sim.scenario import Run, Scenario
+
+    structlog_quiet()
+    scenario, run = _pick_run(args.scenario, args.law)
+    assert isinstance(scenario, Scenario) and isinstance(run, Run)
+    print(
+        f"live demo: {scenario.name}, {run.law.value}, Ts={run.implement.ts:+.2f} m "
+        f"Ty={run.implement.ty:+.2f} m at {args.speed} m/s: the daemon at {scenario.control_rate:g} Hz, "
+        f"GNSS at {scenario.sensors.gnss_rate:g} Hz over a pseudo-terminal, CAN over python-can"
+    )
+    with tempfile.TemporaryDirectory(prefix="implementd-demo-") as workdir:
+        result = asyncio.run(
+            run_demo(
+                scenario,
+                run,
+                Path(workdir),
+                speed=args.speed,
+                progress=lambda text: print(f"  {text}"),
+            )
+        )
+    live, offline = result.live_stats, result.offline_stats
+    print(f"  stop: {result.live.stop_reason} after {result.live.duration:.1f} s")
+    print(f"  {'|y_T| (m)':<34}{'median':>8}{'p95':>8}{'max':>8}")
+    print(
+        f"  {'live: daemon + simulator, real I/O':<34}{live.median:>8.3f}{live.p95:>8.3f}{live.max:>8.3f}"
+    )
+    print(
+        f"  {'offline simulator, same scenario':<34}{offline.median:>8.3f}{offline.p95:>8.3f}{offline.max:>8.3f}"
+    )
+    d = result.daemon_stats
+    print(
+        f"  control loop: {d['ticks']} ticks, {d['overruns']} overruns, lateness p50 "
+        f"{d['lateness_p50_ms']} ms, p99 {d['lateness_p99_ms']} ms, max {d['lateness_max_ms']} ms"
+    )
+    print(
+        f"  set-points seen by the ECU: {result.live.setpoints_enabled} enabled, "
+        f"{result.live.setpoints_disabled} disabled, {result.live.setpoints_rejected} rejected"
+    )
+    print(f"  faults while engaged: {', '.join(result.faults_seen) or 'none'}")
+    ok = (
+        result.engaged_after is not None
+        and result.live.stop_reason == "path end"
+        and live.max <= offline.max * 1.5 + 0.05
+    )
+    print(
+        "  outcome: "
+        + ("OK, the implement followed the path as in the offline simulation" if ok else "FAILED")
+    )
+    return 0 if ok else 1
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
@@ -151,7 +261,34 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--ty", type=float, help="implement Ty (m, > 0 left of the rear axle)")
     sim.add_argument("--seed", type=int, help="override the sensors' random seed")
     sim.add_argument("--out", help="telemetry CSV (one file per run, suffixed, when several)")
+    sim.add_argument(
+        "--live", action="store_true", help="run in real time against a daemon (pty + CAN)"
+    )
+    sim.add_argument(
+        "--serial-link", default="/tmp/implementd-gnss", help="--live: symlink to the GNSS pty"
+    )
+    sim.add_argument("--can-interface", default="socketcan", help="--live: python-can interface")
+    sim.add_argument("--can-channel", default="vcan0", help="--live: CAN channel")
+    sim.add_argument(
+        "--speed", type=float, help="--live: forward speed (m/s), default the scenario's"
+    )
+    sim.add_argument("--duration", type=float, help="--live: stop after this many seconds")
     sim.set_defaults(handler=_cmd_sim)
+
+    demo = sub.add_parser(
+        "demo", help="the live demo: daemon + simulator over a pty and CAN, one process"
+    )
+    demo.add_argument(
+        "scenario",
+        nargs="?",
+        default=str(default_scenario_dir() / "paper-field.toml"),
+        help="scenario TOML",
+    )
+    demo.add_argument("--law", choices=_law_names(), default="backstepping")
+    demo.add_argument(
+        "--speed", type=float, default=2.0, help="forward speed (m/s); the paper drove 0.75"
+    )
+    demo.set_defaults(handler=_cmd_demo)
 
     report = sub.add_parser("report", help="draw the paper's figures from telemetry CSV files")
     report.add_argument("files", nargs="+", help="telemetry CSV files")

@@ -169,6 +169,7 @@ class Daemon:
             asyncio.create_task(self.gnss.run(), name="gnss"),
             asyncio.create_task(self._control_loop(), name="control"),
             asyncio.create_task(self._summary_loop(), name="summary"),
+            asyncio.create_task(self._can_recovery_loop(), name="can-recovery"),
         ]
         self.log.info(
             "daemon_started",
@@ -251,6 +252,20 @@ class Daemon:
                 )
             for callback in self._tick_callbacks:
                 callback(output)
+
+    async def _can_recovery_loop(self) -> None:
+        """Reopen a failed CAN link (interface down, dead receive thread) with backoff.
+
+        The control loop keeps running meanwhile: with no frames, the encoder goes stale and the
+        supervisor holds FAULT/STANDBY; once frames flow again it returns to READY, never to
+        ENGAGED by itself.
+        """
+        while True:
+            await asyncio.sleep(0.1)
+            if self.can.failed or not self.can.is_open:
+                self.log.warning("can_link_reopening", error=self.can.last_error)
+                if await self.can.reopen():
+                    self.log.info("can_link_reopened")
 
     async def _summary_loop(self) -> None:
         while True:

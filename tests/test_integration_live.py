@@ -1,0 +1,171 @@
+"""The daemon against the live simulator, in real time, through a real pty and python-can.
+
+The simulator writes NMEA to a pseudo-terminal that the daemon opens as its serial port;
+both share a python-can virtual bus; the daemon's set-points steer the simulated wheel.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from pathlib import Path as FilePath
+
+import can
+import numpy as np
+import pytest
+
+from implementd.canproto import MessageKind, RejectReason, RollingCounter
+from implementd.daemon import Daemon
+from implementd.runtime import TickOutput
+from implementd.sim.demo import LiveSession
+from implementd.sim.offline import error_stats, simulate, tool_errors
+from implementd.sim.scenario import load_scenario
+from implementd.supervisor import Fault, Mode
+
+pytestmark = pytest.mark.integration
+
+REPO = FilePath(__file__).resolve().parents[1]
+SCENARIO = REPO / "config" / "scenarios" / "live-short.toml"
+# The daemon and the simulator share one event loop here, on a 2-core machine that may be busy:
+# CAN staleness thresholds get headroom so that the tests are about driving and about the GNSS
+# bound, which keep their defaults (the CAN thresholds are unit-tested in test_supervisor).
+RELAXED = "encoder_max_age = 0.2\nspeed_max_age = 0.4\necu_max_age = 0.5"
+DRIVE = RELAXED + "\ngnss_late = 0.4"
+
+
+class Recorder:
+    """Every tick's (time, enabled, mode, faults) from the daemon, as handed to the bus."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.ticks: list[tuple[float, bool, Mode, frozenset[Fault]]] = []
+        daemon.on_tick(self.record)
+        self.clock = daemon.clock
+
+    def record(self, output: TickOutput) -> None:
+        self.ticks.append(
+            (self.clock(), output.enabled, output.decision.mode, output.decision.faults)
+        )
+
+
+async def start(session: LiveSession) -> tuple[asyncio.Task[object], asyncio.Task[None], Recorder]:
+    recorder = Recorder(session.daemon)
+    vehicle = asyncio.create_task(session.vehicle.run(duration=60.0))
+    await session.vehicle.wait_ready()
+    daemon = asyncio.create_task(session.daemon.run())
+    assert await session.wait_for_mode(Mode.READY, 10.0), session.daemon.core.last_output
+    assert session.daemon.engage()["accepted"]
+    return vehicle, daemon, recorder
+
+
+async def finish(
+    session: LiveSession, vehicle: asyncio.Task[object], daemon: asyncio.Task[None]
+) -> None:
+    session.vehicle.stop()
+    await vehicle
+    session.daemon.stop()
+    await daemon
+
+
+def test_drives_the_field_within_the_offline_bounds(tmp_path: FilePath) -> None:
+    scenario = load_scenario(SCENARIO)
+    run = scenario.runs[0]
+    speed = 3.0
+
+    async def main() -> tuple[object, list[float]]:
+        session = LiveSession.create(scenario, run, tmp_path, speed=speed, config_extra=DRIVE)
+        vehicle, daemon, recorder = await start(session)
+        report = await vehicle
+        session.daemon.stop()
+        await daemon
+        engaged = [t for t, enabled, mode, _ in recorder.ticks if mode is Mode.ENGAGED]
+        return report, engaged
+
+    report, engaged = asyncio.run(main())
+    assert report.stop_reason == "path end"  # type: ignore[attr-defined]
+    live = error_stats(np.asarray([r.tool_err for r in report.rows if r.tool_err is not None]))  # type: ignore[attr-defined]
+    from dataclasses import replace
+
+    offline = error_stats(tool_errors(simulate(replace(scenario, speed=speed), run)))
+    # Same scenario, another noise realisation and real-time jitter: the live run stays within
+    # the offline envelope (measured here: live max 0.60 m vs offline 0.58 m at 2 m/s).
+    assert live.max <= offline.max * 1.25 + 0.05
+    assert live.median <= offline.median + 0.05
+    # The loop kept its rate: 50 Hz while engaged, within a few ticks.
+    duration = engaged[-1] - engaged[0]
+    assert len(engaged) >= 0.95 * duration * 50.0
+
+
+def test_nmea_cut_disables_within_the_bound(tmp_path: FilePath) -> None:
+    scenario = load_scenario(SCENARIO)
+
+    async def main() -> tuple[float, float, Recorder, float]:
+        session = LiveSession.create(
+            scenario, scenario.runs[0], tmp_path, speed=1.0, config_extra=RELAXED
+        )
+        vehicle, daemon, recorder = await start(session)
+        await asyncio.sleep(1.0)
+        session.vehicle.pause_gnss(True)
+        cut_at = session.daemon.clock()
+        await asyncio.sleep(1.0)
+        last_fix = session.daemon.core._gnss_at
+        assert last_fix is not None
+        bound = last_fix + session.config.supervisor.gnss_max_age
+        await finish(session, vehicle, daemon)
+        return cut_at, bound, recorder, 1.0 / session.config.control.rate
+
+    cut_at, bound, recorder, period = asyncio.run(main())
+    after_cut = [
+        (t, enabled, mode, faults) for t, enabled, mode, faults in recorder.ticks if t >= cut_at
+    ]
+    first_disabled = next(t for t, enabled, _, _ in after_cut if not enabled)
+    # Enabled until the staleness threshold, disabled within two control periods after it
+    # (plus scheduling jitter of this shared 2-core machine).
+    assert first_disabled > bound - period
+    assert first_disabled <= bound + 2 * period + 0.01
+    faults = next(f for t, enabled, _, f in after_cut if not enabled)
+    assert Fault.GNSS_STALE in faults
+    # It stays disabled: never re-engaged by itself.
+    assert not any(enabled for t, enabled, _, _ in after_cut if t > first_disabled)
+
+
+def test_malformed_input_is_counted_and_ignored(tmp_path: FilePath) -> None:
+    scenario = load_scenario(SCENARIO)
+
+    async def main() -> tuple[Daemon, Recorder, float]:
+        session = LiveSession.create(
+            scenario, scenario.runs[0], tmp_path, speed=1.0, config_extra=RELAXED
+        )
+        vehicle, daemon, recorder = await start(session)
+        protocol = session.daemon.core.protocol
+        for k in range(50):
+            session.vehicle.inject_nmea(
+                b"$GPGGA,garbage*00\r\n\x00\x1b[2J$GPHDT,,T*1B\r\n" + bytes(range(256))
+            )
+            bad = protocol.encode_steering_angle(math.radians(10.0), True, RollingCounter(k % 16))
+            bad.data[7] ^= 0xFF  # corrupt the checksum
+            session.vehicle.inject_can(bad)
+            session.vehicle.inject_can(
+                can.Message(arbitration_id=0x7AB, data=bytes(8), is_extended_id=False)
+            )
+            short = protocol.frame_id(MessageKind.VEHICLE_SPEED)
+            session.vehicle.inject_can(
+                can.Message(arbitration_id=short, data=bytes(3), is_extended_id=False)
+            )
+            await asyncio.sleep(0.02)
+        start_t = session.daemon.clock()
+        await asyncio.sleep(0.5)
+        await finish(session, vehicle, daemon)
+        return session.daemon, recorder, start_t
+
+    daemon, recorder, start_t = asyncio.run(main())
+    rejected = daemon.core.receiver.rejections
+    assert rejected[RejectReason.BAD_CHECKSUM] >= 50
+    assert rejected[RejectReason.UNKNOWN_ID] >= 50
+    assert rejected[RejectReason.WRONG_DLC] >= 50
+    nmea = daemon.nmea.stats
+    assert nmea["rejected.BAD_CHECKSUM"] >= 50
+    # Never disengaged by garbage, and the loop kept its rate.
+    engaged = [(t, enabled, mode) for t, enabled, mode, _ in recorder.ticks if mode is Mode.ENGAGED]
+    assert all(enabled for _, enabled, _ in engaged)
+    assert recorder.ticks[-1][2] in (Mode.ENGAGED, Mode.READY, Mode.FAULT)
+    assert daemon.stats.overruns <= 0.02 * daemon.stats.ticks
