@@ -559,6 +559,7 @@ class LiveVehicle:
         self._stop_reason = "not started"
         self._t = 0.0
         self._ready = asyncio.Event()
+        self._opened = False
         self._device: str | None = None
         self._master: int | None = None
         self._slave: int | None = None
@@ -614,8 +615,11 @@ class LiveVehicle:
     # -- observation -----------------------------------------------------------------------
 
     async def wait_ready(self) -> None:
-        """Return once the pty, the symlink and the bus are open."""
+        """Return once the pty, the symlink and the bus are open; raise RuntimeError if
+        :meth:`run` ended before that (its own exception tells why)."""
         await self._ready.wait()
+        if not self._opened:
+            raise RuntimeError("the live vehicle did not start")
 
     @property
     def device(self) -> str | None:
@@ -707,12 +711,14 @@ class LiveVehicle:
                 speed=self._speed,
                 datum=(self._datum.latitude_deg, self._datum.longitude_deg, self._datum.height_m),
             )
+            self._opened = True
             self._ready.set()
             self._stop_reason = await self._loop(loop, duration)
         except asyncio.CancelledError:
             self._stop_reason = "cancelled"
             raise
         finally:
+            self._ready.set()  # wake wait_ready() even when opening failed
             if notifier is not None:
                 await asyncio.to_thread(notifier.stop, 1.0)
             self._close()
