@@ -241,11 +241,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from implementd.daemon import Daemon
     from implementd.logs import configure_logging
 
+    from implementd.io.sd_notify import SdNotifier
+
     configure_logging(json=args.json_logs, level=args.log_level)
     config = load_config(args.config)
-    daemon = Daemon(config)
-    asyncio.run(daemon.run(install_signal_handlers=True))
-    return 0
+    with SdNotifier.from_environment() as notifier:
+        daemon = Daemon(config, notifier=notifier)
+        asyncio.run(daemon.run(install_signal_handlers=True))
+    return 1 if daemon.failed_task is not None else 0
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -89,6 +89,14 @@ class DaemonConfig:
         )
 
 
+def default_dbc() -> Path:
+    """The installed DBC (``<prefix>/share/implementd``), else the source tree's ``dbc/``."""
+    installed = Path(sys.prefix) / "share" / "implementd" / "implementd.dbc"
+    if installed.is_file():
+        return installed
+    return Path(__file__).resolve().parents[1] / "dbc" / "implementd.dbc"
+
+
 def load_config(file: str | Path) -> DaemonConfig:
     """Read and validate the daemon configuration."""
     root = load_toml(file)

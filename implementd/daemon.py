@@ -34,6 +34,7 @@ from structlog.typing import FilteringBoundLogger
 from implementd.canproto import load_protocol
 from implementd.config import DaemonConfig
 from implementd.io.can_io import CanLink, CanSettings
+from implementd.io.sd_notify import SdNotifier
 from implementd.io.serial_gnss import GnssSerialSource, SerialSettings
 from implementd.nmea import NmeaReceiver
 from implementd.path import Path, load_path
@@ -87,8 +88,12 @@ class Daemon:
         path: Path | None = None,
         clock: Callable[[], float] = time.monotonic,
         logger: FilteringBoundLogger | None = None,
+        notifier: SdNotifier | None = None,
     ) -> None:
         self.config = config
+        # Disabled unless given: tests never notify a real systemd.
+        self.notifier = notifier if notifier is not None else SdNotifier(None)
+        self.failed_task: str | None = None
         self.log: FilteringBoundLogger = logger or structlog.get_logger("implementd.daemon")
         self.clock = clock
         protocol = load_protocol(config.can.dbc)
@@ -181,23 +186,34 @@ class Daemon:
         )
         for callback in self._ready_callbacks:
             callback()
+        self.notifier.ready(status=self._status_text())
         try:
             stop_waiter = asyncio.create_task(self._stop.wait())
             done, _ = await asyncio.wait(
                 [stop_waiter, *self._tasks], return_when=asyncio.FIRST_COMPLETED
             )
             for task in done:
-                if task is not stop_waiter and task.exception() is not None:
-                    self.log.error(
-                        "task_failed", task=task.get_name(), error=repr(task.exception())
-                    )
+                if task is not stop_waiter:
+                    # A task ending on its own is a failure (they run until cancelled): exit
+                    # non-zero so that systemd's Restart=on-failure restarts the daemon.
+                    self.failed_task = task.get_name()
+                    error = task.exception() if not task.cancelled() else None
+                    self.log.error("task_failed", task=task.get_name(), error=repr(error))
             stop_waiter.cancel()
         finally:
             await self._shutdown()
 
     # -- internals ------------------------------------------------------------------------------
 
+    def _status_text(self) -> str:
+        return (
+            f"mode={self.core.mode.value} law={self.core.settings.law.value} "
+            f"implement={self.core.settings.implement.name} "
+            f"gnss={'connected' if self.gnss.connected else 'waiting'}"
+        )
+
     async def _shutdown(self) -> None:
+        self.notifier.stopping(status=f"stopping: letting go (mode={self.core.mode.value})")
         for task in self._tasks:
             if task.get_name() == "control":
                 task.cancel()
@@ -250,6 +266,10 @@ class Daemon:
                     reason=transition.reason,
                     faults=sorted(fault.value for fault in transition.faults),
                 )
+            if output.decision.transitions:
+                self.notifier.status(self._status_text())
+            # After the tick and its send: a ping means a whole tick ran.
+            self.notifier.watchdog_tick(began)
             for callback in self._tick_callbacks:
                 callback(output)
 
@@ -270,6 +290,7 @@ class Daemon:
     async def _summary_loop(self) -> None:
         while True:
             await asyncio.sleep(self.config.summary_interval)
+            self.notifier.status(self._status_text())
             output = self.core.last_output
             result = output.result if output is not None else None
             match = result.match if result is not None else None
