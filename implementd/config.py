@@ -9,6 +9,7 @@ configuration file. An unknown key, a wrong type or an out-of-range value fails 
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -134,7 +135,7 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
         bitrate=ct.integer("bitrate", 500_000, low=10_000, high=1_000_000),
         dbc=_resolve(
             base,
-            ct.string("dbc", str(Path(__file__).resolve().parents[1] / "dbc" / "implementd.dbc")),
+            ct.string("dbc", str(default_dbc())),
         ),
         speed_from_can=ct.string("speed_source", "can", choices=("can", "gnss")) == "can",
         missing_frames_timeout=ct.number(
