@@ -11,8 +11,12 @@ import sys
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from implementd.errors import ImplementdError
+
+if TYPE_CHECKING:
+    from implementd.sim.scenario import Run, Scenario
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -89,9 +93,9 @@ def _cmd_sim_offline(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pick_run(scenario_file: str, law_name: str | None) -> tuple[object, object]:
+def _pick_run(scenario_file: str, law_name: str | None) -> tuple[Scenario, Run]:
     from implementd.laws import LawName
-    from implementd.sim.scenario import Run, load_scenario
+    from implementd.sim.scenario import load_scenario
 
     scenario = load_scenario(scenario_file)
     run = scenario.runs[0]
@@ -106,11 +110,9 @@ def _cmd_sim_live(args: argparse.Namespace) -> int:
 
     from implementd.logs import configure_logging
     from implementd.sim.live import LiveSettings, LiveVehicle
-    from implementd.sim.scenario import Run, Scenario
 
     configure_logging(level="info")
     scenario, run = _pick_run(args.scenario, args.law)
-    assert isinstance(scenario, Scenario) and isinstance(run, Run)
     vehicle = LiveVehicle(
         scenario,
         run,
@@ -125,8 +127,9 @@ def _cmd_sim_live(args: argparse.Namespace) -> int:
     stats = report.tool_error
     print(
         f"stop: {report.stop_reason}; {report.duration:.1f} s; |y_T| median {stats.median:.3f} "
-        f"p95 {stats.p95:.3f} max {stats.max:.3f} m; set-points enabled {report.setpoints_enabled}, "
-        f"disabled {report.setpoints_disabled}, rejected {report.setpoints_rejected}"
+        f"p95 {stats.p95:.3f} max {stats.max:.3f} m; set-points enabled "
+        f"{report.setpoints_enabled}, disabled {report.setpoints_disabled}, "
+        f"rejected {report.setpoints_rejected}"
     )
     if args.out is not None:
         from implementd.telemetry import write_telemetry
@@ -142,15 +145,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     import tempfile
 
     from implementd.sim.demo import run_demo, structlog_quiet
-    from implementd.sim.scenario import Run, Scenario
 
     structlog_quiet()
     scenario, run = _pick_run(args.scenario, args.law)
-    assert isinstance(scenario, Scenario) and isinstance(run, Run)
     print(
         f"live demo: {scenario.name}, {run.law.value}, Ts={run.implement.ts:+.2f} m "
-        f"Ty={run.implement.ty:+.2f} m at {args.speed} m/s: the daemon at {scenario.control_rate:g} Hz, "
-        f"GNSS at {scenario.sensors.gnss_rate:g} Hz over a pseudo-terminal, CAN over python-can"
+        f"Ty={run.implement.ty:+.2f} m at {args.speed} m/s: "
+        f"the daemon at {scenario.control_rate:g} Hz, "
+        f"GNSS at {scenario.sensors.gnss_rate:g} Hz over a pseudo-terminal, "
+        "CAN over python-can"
     )
     with tempfile.TemporaryDirectory(prefix="implementd-demo-") as workdir:
         result = asyncio.run(
@@ -165,12 +168,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     live, offline = result.live_stats, result.offline_stats
     print(f"  stop: {result.live.stop_reason} after {result.live.duration:.1f} s")
     print(f"  {'|y_T| (m)':<34}{'median':>8}{'p95':>8}{'max':>8}")
-    print(
-        f"  {'live: daemon + simulator, real I/O':<34}{live.median:>8.3f}{live.p95:>8.3f}{live.max:>8.3f}"
-    )
-    print(
-        f"  {'offline simulator, same scenario':<34}{offline.median:>8.3f}{offline.p95:>8.3f}{offline.max:>8.3f}"
-    )
+    for label, stats in (
+        ("live: daemon + simulator, real I/O", live),
+        ("offline simulator, same scenario", offline),
+    ):
+        print(f"  {label:<34}{stats.median:>8.3f}{stats.p95:>8.3f}{stats.max:>8.3f}")
     d = result.daemon_stats
     print(
         f"  control loop: {d['ticks']} ticks, {d['overruns']} overruns, lateness p50 "
@@ -239,9 +241,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from implementd.config import load_config
     from implementd.daemon import Daemon
-    from implementd.logs import configure_logging
-
     from implementd.io.sd_notify import SdNotifier
+    from implementd.logs import configure_logging
 
     configure_logging(json=args.json_logs, level=args.log_level)
     config = load_config(args.config)

@@ -83,10 +83,11 @@ Commands:
 Error codes: ``bad_json`` (not UTF-8 JSON), ``bad_request`` (not an object, missing or
 mistyped field, unknown field, bad id), ``unknown_command``, ``out_of_range`` (a number outside
 its range or not finite), ``unknown_law``, ``unknown_preset``, ``h5_violated``, ``would_fault``,
-``refused`` (engage/disengage), ``not_while_engaged``, ``path_invalid``, ``state_error`` (not
-used for replies to changes: a failed save is reported as ``persisted: false`` with a
-``warning``), ``internal_error``; from the server: ``line_too_long``, ``idle_timeout``,
-``too_many_clients``.
+``refused`` (engage/disengage), ``not_while_engaged``, ``path_invalid``, ``internal_error``;
+from the server: ``line_too_long``, ``idle_timeout``, ``too_many_clients``. ``details`` come
+with ``refused`` (mode, faults, reasons), ``h5_violated`` (reach, min_radius) and
+``would_fault`` (tool_error, as in the geometry reply). A change that was applied but could not
+be saved is not an error: the reply has ``"persisted": false`` and a ``warning``.
 
 Example::
 
@@ -151,7 +152,6 @@ class ErrorCode(StrEnum):
     REFUSED = "refused"
     NOT_WHILE_ENGAGED = "not_while_engaged"
     PATH_INVALID = "path_invalid"
-    STATE_ERROR = "state_error"
     INTERNAL_ERROR = "internal_error"
     LINE_TOO_LONG = "line_too_long"
     IDLE_TIMEOUT = "idle_timeout"

@@ -9,10 +9,11 @@ message go to stderr); 2 the daemon cannot be reached, the reply is not understo
 
 Wiring (``implementd/cli.py``)::
 
-    ctl = sub.add_parser("ctl", help="control a running daemon")
-    from implementd.ctl import add_arguments
-    add_arguments(ctl)
-    ctl.set_defaults(handler=lambda args: implementd.ctl.run(args))
+    from implementd import ctl as ctl_cli
+
+    ctl = sub.add_parser("ctl", help="control a running daemon over its socket")
+    ctl_cli.add_arguments(ctl)
+    ctl.set_defaults(handler=ctl_cli.run)
 """
 
 from __future__ import annotations
@@ -441,7 +442,9 @@ def run(args: argparse.Namespace, *, out: TextIO | None = None, err: TextIO | No
     stderr = err if err is not None else sys.stderr
     try:
         request = build_request(args)
-        if getattr(args, "watch", False) and (args.interval <= 0 or (args.count or 1) < 1):
+        if getattr(args, "watch", False) and (
+            not args.interval > 0 or (args.count is not None and args.count < 1)
+        ):
             raise UsageError("status --watch: --interval must be > 0 and --count >= 1")
         if not args.timeout > 0:
             raise UsageError("--timeout must be > 0")

@@ -157,7 +157,7 @@ def test_malformed_input_is_counted_and_ignored(tmp_path: FilePath) -> None:
         await finish(session, vehicle, daemon)
         return session.daemon, recorder, start_t
 
-    daemon, recorder, start_t = asyncio.run(main())
+    daemon, recorder, _start_t = asyncio.run(main())
     rejected = daemon.core.receiver.rejections
     assert rejected[RejectReason.BAD_CHECKSUM] >= 50
     assert rejected[RejectReason.UNKNOWN_ID] >= 50

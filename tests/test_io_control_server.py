@@ -7,6 +7,7 @@ import contextlib
 import itertools
 import json
 import os
+import random
 import shutil
 import socket
 import stat
@@ -165,11 +166,23 @@ def test_settings_are_validated(sock_dir: Path) -> None:
         ControlServerSettings(max_clients=0)
 
 
-async def ticker(period: float, ticks: list[float], stop: asyncio.Event) -> None:
-    """Stands in for the control loop: records when each tick ran."""
-    while not stop.is_set():
-        ticks.append(time.monotonic())
-        await asyncio.sleep(period)
+class Turns:
+    """Counts event-loop turns (a task that only yields) and which turn each request ran in."""
+
+    def __init__(self, handler: Any) -> None:
+        self.handler = handler
+        self.turn = 0
+        self.seen: list[int] = []
+
+    def handle_line(self, line: bytes, now: float) -> bytes:
+        self.seen.append(self.turn)
+        reply: bytes = self.handler.handle_line(line, now)
+        return reply
+
+    async def spin(self, stop: asyncio.Event) -> None:
+        while not stop.is_set():
+            self.turn += 1
+            await asyncio.sleep(0)
 
 
 def test_garbage_flood_gets_error_replies_and_does_not_stall_the_loop(
@@ -177,17 +190,17 @@ def test_garbage_flood_gets_error_replies_and_does_not_stall_the_loop(
 ) -> None:
     world = World(tmp_path)
     path = sock_dir / "g.sock"
-    rng = __import__("random").Random(7)
+    rng = random.Random(7)
     # Many short lines: the most requests per byte the server buffers (64 KiB limit).
-    lines = [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 40))) for _ in range(10000)]
+    lines = [bytes(rng.randrange(256) for _ in range(rng.randrange(1, 40))) for _ in range(5000)]
     lines = [line.replace(b"\n", b"") + b"\n" for line in lines]
     lines = [line for line in lines if line.strip()]
+    turns = Turns(world.handler)
 
     async def main() -> None:
-        ticks: list[float] = []
         stop = asyncio.Event()
-        async with server_for(world, path):
-            loop_task = asyncio.create_task(ticker(0.005, ticks, stop))
+        async with ControlServer(turns, ControlServerSettings(path=path)):
+            spinner = asyncio.create_task(turns.spin(stop))
             reader, writer = await asyncio.open_unix_connection(str(path), limit=1 << 20)
 
             async def flood() -> None:
@@ -195,23 +208,21 @@ def test_garbage_flood_gets_error_replies_and_does_not_stall_the_loop(
                 await writer.drain()
 
             flooding = asyncio.create_task(flood())
-            started = time.monotonic()
             replies = [await read_reply(reader) for _ in range(len(lines) + 1)]
-            ended = time.monotonic()
             await flooding
             stop.set()
-            await loop_task
+            await spinner
             writer.close()
         assert all(reply["ok"] is False for reply in replies[:-1])
         assert {reply["error"]["code"] for reply in replies[:-1]} <= {"bad_json", "bad_request"}
         assert replies[-1]["id"] == "last"
         assert replies[-1]["ok"]
-        during = [t for t in ticks if started <= t <= ended]
-        gaps = [b - a for a, b in itertools.pairwise(during)]
-        assert len(during) >= 2
-        # The "control loop" (5 ms timer) kept running during the flood: the server yields after
-        # each request. Without that, a buffer full of short lines is one ~0.1-0.2 s burst.
-        assert max(gaps) < 0.05, max(gaps)
+        # Every request ran in a loop turn of its own: the server yields after each one, so the
+        # control loop's timers run between any two requests however fast they arrive. (Without
+        # the yield, a buffer full of short lines is handled in one turn: thousands of requests.)
+        assert len(turns.seen) == len(replies)
+        longest = max(len(list(group)) for _, group in itertools.groupby(turns.seen))
+        assert longest == 1, longest
 
     run(main())
 

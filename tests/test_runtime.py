@@ -124,7 +124,8 @@ def test_ready_then_engage_commands_the_law(tmp_path: FilePath) -> None:
     # implement 2.5 m behind first swings right (eq. Cond01's alpha gamma Ts term).
     assert ticks[-1][2] > 0.0
     output = world.core.last_output
-    assert output is not None and output.result is not None
+    assert output is not None
+    assert output.result is not None
     assert output.result.tool_lateral == pytest.approx(0.3 - 0.5, abs=1e-3)
 
 

@@ -497,6 +497,32 @@ def test_override_disengages_and_needs_a_disable_to_rearm(
 # Path end, settings, errors
 
 
+def test_a_stall_is_integrated_not_replayed(scenario: Scenario, tmp_path: Path) -> None:
+    vehicle, daemon, _ = start(scenario, tmp_path)
+    x: list[float] = []
+
+    async def script() -> None:
+        await after(vehicle, 0.3)
+        x.append(vehicle.truth.pose.x)
+        time.sleep(0.5)  # block the event loop on purpose: the simulator is stalled
+        await after(vehicle, 0.01)
+        x.append(vehicle.truth.pose.x)
+
+    started = time.monotonic()
+    report = asyncio.run(drive(vehicle, daemon, script, duration=1.0))
+    wall = time.monotonic() - started
+    assert report.stop_reason == "duration"
+    assert 45 <= report.skipped_ticks <= 60
+    # The vehicle kept moving through the stall (2 m/s: about 1 m in 0.5 s), in real time...
+    assert x[1] - x[0] == pytest.approx(2.0 * 0.5, abs=0.15)
+    assert wall < 1.6
+    # ...but no burst of frames made up for the ticks that were skipped.
+    assert report.frames_sent["STEER_ANGLE_SENSOR"] == report.ticks
+    assert report.ticks + report.skipped_ticks == 101
+    # The bus stayed clean across the stall: after the silence the counters just go on.
+    assert all(n == 0 for n in daemon.can_rx.rejections.values())
+
+
 def test_stops_at_the_path_end_with_exact_tool_error(tmp_path: Path) -> None:
     file = tmp_path / "short.toml"
     file.write_text(

@@ -10,7 +10,9 @@ signs follow conventions.md (yaw CCW from east, delta > 0 steers left, y > 0 lef
 
 Time. One physics tick every 1 / ``physics_rate`` s, scheduled on absolute deadlines
 ``t0 + k / physics_rate`` of the event loop's clock (``loop.time()``), so the rate does not drift
-whatever each tick costs; a late tick runs at once and is counted. Simulated time is
+whatever each tick costs; a late tick runs at once and is counted. After a stall of more than
+0.25 s the missed ticks are integrated in one step, without sensor output, rather than replayed
+as a burst of stale frames. Simulated time is
 ``t = k / physics_rate`` s since the start, which is also real time since the start. The
 injectable ``clock`` (monotonic seconds) timestamps received frames and times the set-point
 timeout; ``wall_clock`` (POSIX seconds) only sets the UTC time of day printed in GGA.
@@ -118,6 +120,7 @@ DEFAULT_DBC: Final = Path(__file__).resolve().parents[2] / "dbc" / "implementd.d
 DEFAULT_DATUM: Final = Datum(45.7597, 3.1106, 400.0)
 MAX_SPEED: Final = 30.0  # m/s, the DBC's SPEED range
 _EPOCH_HISTORY: Final = 4096
+_MAX_CATCH_UP: Final = 0.25  # s behind schedule before ticks are skipped rather than replayed
 _SECONDS_PER_DAY: Final = 86400.0
 
 
@@ -431,6 +434,7 @@ class LiveReport:
     duration: float  # simulated (= real) s
     ticks: int
     late_ticks: int  # physics ticks started more than half a period late
+    skipped_ticks: int  # ticks integrated without sensor output after a stall > 0.25 s
     max_lateness: float  # s
     epochs_written: int
     epochs_dropped: int  # the pty refused them
@@ -459,6 +463,7 @@ class LiveReport:
 class _Counts:
     ticks: int = 0
     late_ticks: int = 0
+    skipped_ticks: int = 0
     max_lateness: float = 0.0
     epochs_written: int = 0
     epochs_dropped: int = 0
@@ -660,6 +665,7 @@ class LiveVehicle:
             duration=self._t,
             ticks=c.ticks,
             late_ticks=c.late_ticks,
+            skipped_ticks=c.skipped_ticks,
             max_lateness=c.max_lateness,
             epochs_written=c.epochs_written,
             epochs_dropped=c.epochs_dropped,
@@ -763,6 +769,15 @@ class LiveVehicle:
                 counts.max_lateness = lateness
             if lateness > 0.5 * period:
                 counts.late_ticks += 1
+            if lateness > _MAX_CATCH_UP:
+                # A stall (suspended process, swapping): the vehicle went on moving, but the
+                # sensors were not sampling. Integrate the gap in one go instead of replaying
+                # it as a burst of stale frames and epochs.
+                skip = int(lateness / period)
+                self._vehicle.step(skip * period, self._speed)
+                tick += skip
+                counts.skipped_ticks += skip
+                self._log.warning("live.stalled", seconds=round(lateness, 3), skipped_ticks=skip)
 
     def _tick(self, t: float) -> str | None:
         now = self._clock()
