@@ -136,6 +136,7 @@ MAX_LINE_BYTES: Final = 64 * 1024
 MAX_ID_LENGTH: Final = 128
 MAX_FILE_LENGTH: Final = 4096
 _MAX_SAFE_INT: Final = 2**53
+_AUDITED: Final = frozenset({"engage", "disengage", "law", "gains", "geometry", "path"})
 
 
 class ErrorCode(StrEnum):
@@ -422,6 +423,10 @@ class ControlHandler:
     ``state_store`` (optional) receives every accepted law/gains/geometry change;
     ``path_loader`` turns an absolute file name into a :class:`~implementd.path.Path` (the
     daemon binds its spacing and smoothing settings); it may raise any ImplementdError/OSError.
+    ``audit`` (optional) is called after every request that changes or tries to change
+    something (engage, disengage, law, gains, geometry, path), accepted or not, with the command
+    and the reply's fields, so the daemon can log who changed what (a raising callback is
+    ignored: it must not turn a done change into an error reply).
     """
 
     def __init__(
@@ -431,8 +436,10 @@ class ControlHandler:
         *,
         state_store: StateStore | None,
         path_loader: Callable[[str], Path],
+        audit: Callable[[str, Mapping[str, object]], None] | None = None,
     ) -> None:
         self.core = core
+        self.audit = audit
         self.presets = presets
         self.state_store = state_store
         self.path_loader = path_loader
@@ -478,9 +485,15 @@ class ControlHandler:
             cmd = raw_cmd
             self.counters[f"cmd.{cmd}"] += 1
             result = handler(_Fields(request), now)
+            self._audit(cmd, {"ok": True, **result})
             return _encode({"id": request_id, "ok": True, "cmd": cmd, **result})
         except _RejectedError as rejected:
             self.counters[f"error.{rejected.code.value}"] += 1
+            if cmd is not None:
+                self._audit(
+                    cmd,
+                    {"ok": False, "code": rejected.code.value, "message": rejected.message},
+                )
             return error_line(
                 rejected.code,
                 rejected.message,
@@ -496,6 +509,14 @@ class ControlHandler:
                 request_id=request_id,
                 cmd=cmd,
             )
+
+    def _audit(self, cmd: str, fields: Mapping[str, object]) -> None:
+        if self.audit is None or cmd not in _AUDITED:
+            return
+        try:
+            self.audit(cmd, fields)
+        except Exception:
+            self.counters["audit_failed"] += 1
 
     def restore(self) -> RestoreOutcome:
         """Install the saved law, gains and geometry over the configured ones (at start-up).

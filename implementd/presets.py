@@ -77,3 +77,14 @@ def load_presets(directory: str | Path) -> Mapping[str, ImplementGeometry]:
         preset = load_preset(file)
         presets[preset.name] = preset  # names equal unique file stems: no duplicates possible
     return MappingProxyType(presets)
+
+
+def resolve_preset(
+    presets: Mapping[str, ImplementGeometry], name: str, *, key: str = "implement.preset"
+) -> ImplementGeometry:
+    """The preset called ``name``; a :class:`ConfigError` on ``key`` lists the known ones."""
+    preset = presets.get(name)
+    if preset is None:
+        known = ", ".join(sorted(presets)) or "none"
+        raise ConfigError(key, f"unknown implement preset {name!r} (known: {known})")
+    return preset

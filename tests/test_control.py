@@ -809,3 +809,30 @@ def test_replacing_settings_outside_keeps_handler_consistent(tmp_path: FilePath)
     world = World(tmp_path)
     world.core.apply_settings(replace(world.core.settings, law=LawName.LINE_SHIFT))
     assert world.ask(cmd="status")["law"] == "line-shift"
+
+
+def test_audit_sees_every_change_accepted_or_not(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    events: list[tuple[str, dict[str, Any]]] = []
+    world.handler.audit = lambda cmd, fields: events.append((cmd, dict(fields)))
+    world.ask(cmd="status")
+    world.ask(cmd="presets")
+    world.ask(cmd="geometry", preset="front-hoe")
+    world.ask(cmd="geometry", ts=99.0, ty=0.0)
+    world.ask(cmd="engage")
+    world.ask(cmd="nope")
+    assert [(cmd, fields["ok"]) for cmd, fields in events] == [
+        ("geometry", True),
+        ("geometry", False),
+        ("engage", True),
+    ]
+    assert events[0][1]["geometry"]["new"]["name"] == "front-hoe"
+    assert events[1][1]["code"] == "out_of_range"
+
+    def broken(cmd: str, fields: Any) -> None:
+        raise RuntimeError("log sink down")
+
+    world.handler.audit = broken
+    reply = world.ask(cmd="law", law="classical")
+    assert reply["ok"]  # the change was made: a failing audit sink does not undo or hide it
+    assert world.handler.counters["audit_failed"] == 1

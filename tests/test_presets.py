@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from implementd.errors import ConfigError
 from implementd.geometry import ImplementGeometry
-from implementd.presets import load_preset, load_presets, valid_preset_name
+from implementd.presets import load_preset, load_presets, resolve_preset, valid_preset_name
 
 SHIPPED = Path(__file__).resolve().parents[1] / "config" / "implements"
 
@@ -135,3 +135,11 @@ def test_round_trip_of_any_in_range_geometry(
     file = write(folder, "p", f'name = "p"\ndescription = "d"\nts = {ts!r}\nty = {ty!r}\n')
     preset = load_preset(file)
     assert (preset.ts, preset.ty) == (ts, ty)
+
+
+def test_resolve_preset_names_the_config_key() -> None:
+    presets = load_presets(SHIPPED)
+    assert resolve_preset(presets, "front-hoe") is presets["front-hoe"]
+    with pytest.raises(ConfigError, match="rear-weeder") as info:
+        resolve_preset(presets, "plough")
+    assert info.value.key == "implement.preset"
