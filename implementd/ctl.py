@@ -294,7 +294,7 @@ def _command_text(command: Mapping[str, Any]) -> str:
     state = "enabled" if command.get("enabled") else "disabled"
     kind = command.get("kind")
     text = f"{_num(command.get('angle_deg'), '+.2f', 'deg')} {state}"
-    if kind:
+    if kind and kind != "disabled":
         text += f" ({kind})"
     if command.get("cannot_command"):
         text += f", law cannot command: {command['cannot_command']}"
