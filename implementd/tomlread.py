@@ -27,6 +27,8 @@ def load_toml(path: str | Path, *, error: type[ConfigError] = ConfigError) -> Ta
         raise error(str(file), f"cannot be read: {err.strerror or err}") from err
     except tomllib.TOMLDecodeError as err:
         raise error(str(file), f"is not valid TOML: {err}") from err
+    except UnicodeDecodeError as err:  # tomllib decodes the bytes before parsing
+        raise error(str(file), f"is not valid TOML: not UTF-8 ({err.reason})") from err
     return Table(data, "", error=error, origin=file)
 
 
