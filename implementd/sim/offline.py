@@ -61,7 +61,13 @@ def start_state(scenario: Scenario, run: Run) -> VehicleState:
     if start.lateral_offset is not None:
         lateral = start.lateral_offset
     else:
-        lateral = (start.tool_offset or 0.0) - run.implement.ty
+        # On a straight T's lateral is y_O + Ts sin(h) + Ty cos(h) for a heading offset h.
+        heading_offset = start.heading_offset
+        lateral = (
+            (start.tool_offset or 0.0)
+            - run.implement.ts * math.sin(heading_offset)
+            - run.implement.ty * math.cos(heading_offset)
+        )
     x = px - lateral * math.sin(heading)
     y = py + lateral * math.cos(heading)
     return VehicleState(pose=Pose2D(x, y, wrap_angle(heading + start.heading_offset)))

@@ -9,8 +9,9 @@ names (L1, C1, ...) label the telemetry. A scenario may instead name a path file
 (``path.file``, any format :func:`implementd.path.load_path` reads), relative to the scenario.
 
 The start pose is given by the implement's lateral offset from the path at s = start.s on a
-straight part (``start.tool_offset``, m, > 0 left) and a heading offset; O is placed so that T is
-exactly there: y_O = tool_offset - Ty (theta~ = 0). ``start.lateral_offset`` places O instead.
+straight part (``start.tool_offset``, m, > 0 left) and a heading offset h; O is placed so that T is
+exactly there: y_O = tool_offset - Ts sin(h) - Ty cos(h) (y_O = tool_offset - Ty for h = 0).
+``start.lateral_offset`` places O instead.
 
 ``[[runs]]`` lists the runs (law and implement geometry each); ``[sweep]`` multiplies them over a
 list of Ts values. Every key is checked: an unknown, mistyped or out-of-range key fails the load
@@ -284,6 +285,9 @@ def _read_runs(root: Table, default_implement: ImplementGeometry) -> list[Run]:
     sweep = root.table("sweep")
     if "ts" in sweep:
         ts_values = sweep.numbers("ts", unit="m")
+        for ts in ts_values:
+            if not -20.0 <= ts <= 20.0:  # the bounds of runs[].ts and implement.ts
+                raise sweep.fail("ts", f"entries must be in [-20, 20] (m), got {ts:g}")
         laws = sweep.strings("laws", choices=LAW_NAMES) if "laws" in sweep else ["backstepping"]
         ty = sweep.number("ty", default_implement.ty, low=-20.0, high=20.0, unit="m")
         for law_name in laws:
