@@ -48,12 +48,16 @@ def linear_tool_settling(
     """Distance until the linearised implement error stays within ``band`` (None: never).
 
     States (x1, theta~) on a straight from x1 = ``initial``, theta~ = 0, integrated exactly
-    (matrix exponential) on a 1 cm grid; see the module docstring for the two systems.
+    (matrix exponential) on a 1 cm grid; see the module docstring for the two systems. None
+    also when the error still leaves the band within 200 m of the 1000 m horizon (a cascade
+    at or just above its stability limit Ts = -1/k_y), never a distance cut at the horizon.
     """
     if law is LawName.CLASSICAL:
         return None  # O is regulated to the line, so y_T tends to Ty, not to 0
     if law is LawName.BACKSTEPPING:
         k_y, k_t = gains.backstepping.k_y, gains.backstepping.k_theta
+        if 1.0 + k_y * ts <= 0.0:  # the damping k_theta (1 + k_y Ts) is not positive
+            return None
         system = np.array([[-ts * k_t * k_y, 1.0 - ts * k_t], [-k_t * k_y, -k_t]])
         output = np.array([1.0, 0.0])
     else:
@@ -71,8 +75,8 @@ def linear_tool_settling(
         if abs(float(output @ state)) >= band:
             last_outside = index * step
         elif index * step > last_outside + 200.0:
-            break
-    return last_outside
+            return last_outside
+    return None
 
 
 @dataclass(frozen=True, slots=True)
