@@ -24,13 +24,18 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-from implementd.telemetry import Telemetry, read_telemetry
+from implementd.telemetry import Telemetry, TelemetryError, meta_path, read_telemetry
 
 
-def _segment_spans(telemetry: Telemetry) -> list[tuple[str, float, float]]:
+def _segment_spans(telemetry: Telemetry, source: Path) -> list[tuple[str, float, float]]:
     declared = telemetry.meta.get("segments")
     if isinstance(declared, list) and declared:
-        return [(str(name), float(start), float(end)) for name, start, end in declared]
+        try:
+            return [(str(name), float(start), float(end)) for name, start, end in declared]
+        except (TypeError, ValueError) as err:
+            raise TelemetryError(
+                f"{meta_path(source)}: 'segments' must be a list of [name, start, end]"
+            ) from err
     spans: list[tuple[str, float, float]] = []
     s = telemetry.columns["s"]
     for index, name in enumerate(telemetry.segments):
@@ -57,13 +62,16 @@ def _shade_segments(axes: Axes, spans: list[tuple[str, float, float]]) -> None:
 
 def write_report(files: Sequence[str | Path], out_dir: str | Path) -> list[Path]:
     """Draw the figures for ``files`` into ``out_dir``; returns the paths written."""
+    if not files:
+        raise TelemetryError("no telemetry file to report on")
     runs = [read_telemetry(file) for file in files]
+    spans = _segment_spans(runs[0], Path(files[0]))
     target = Path(out_dir)
     target.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
 
     fig, axes = plt.subplots(figsize=(11, 4.5))
-    _shade_segments(axes, _segment_spans(runs[0]))
+    _shade_segments(axes, spans)
     for run in runs:
         axes.plot(run.columns["s"], run.columns["tool_err"], label=run.name, linewidth=1.0)
     axes.axhline(0.0, color="k", linewidth=0.5)
