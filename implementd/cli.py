@@ -95,7 +95,7 @@ def _cmd_sim_offline(args: argparse.Namespace) -> int:
 
 def _pick_run(scenario_file: str, law_name: str | None) -> tuple[Scenario, Run]:
     from implementd.laws import LawName
-    from implementd.sim.scenario import load_scenario
+    from implementd.sim.scenario import Run, load_scenario
 
     scenario = load_scenario(scenario_file)
     run = scenario.runs[0]

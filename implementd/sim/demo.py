@@ -23,6 +23,7 @@ from implementd.config import DaemonConfig, load_config
 from implementd.daemon import Daemon
 from implementd.geodesy import Datum
 from implementd.path import Path
+from implementd.runtime import TickOutput
 from implementd.sim.live import LiveReport, LiveSettings, LiveVehicle
 from implementd.sim.offline import ErrorStats, RunResult, error_stats, simulate, tool_errors
 from implementd.sim.scenario import Run, Scenario
@@ -101,6 +102,10 @@ capture_distance = 5.0
 fix_debounce = 0.5
 capture_distance = 2.0
 max_tool_error = 1.0
+# The simulator shares this process and its event loop: a stall of the process stops both the
+# vehicle's frames and the daemon, so CAN staleness gets headroom over the robot's defaults.
+encoder_max_age = 0.15
+speed_max_age = 0.3
 {extra}
 """,
         encoding="utf-8",
@@ -195,8 +200,22 @@ async def run_demo(
     """Drive ``run`` through ``scenario`` live and compare with the offline simulation."""
     session = LiveSession.create(scenario, run, workdir, speed=speed)
     faults: set[str] = set()
-    session.daemon.on_tick(lambda out: faults.update(f.value for f in out.decision.faults))
-    vehicle_task = asyncio.create_task(session.vehicle.run(duration=timeout))
+    dropped_out: list[float] = []
+
+    def watch(output: TickOutput) -> None:
+        faults.update(f.value for f in output.decision.faults)
+        if (
+            engaged_after is not None
+            and output.decision.mode is not Mode.ENGAGED
+            and not dropped_out
+        ):
+            # A fault let go of the wheel: the demo has failed; stop instead of driving on.
+            dropped_out.append(time.monotonic())
+            session.vehicle.stop()
+
+    session.daemon.on_tick(watch)
+    duration = min(timeout, 1.5 * scenario.path.length / speed + 20.0)
+    vehicle_task = asyncio.create_task(session.vehicle.run(duration=duration))
     await session.vehicle.wait_ready()
     daemon_task = asyncio.create_task(session.daemon.run())
     started = time.monotonic()
