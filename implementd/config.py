@@ -18,6 +18,7 @@ from implementd.errors import ConfigError
 from implementd.estimation import LeverArm
 from implementd.geometry import ImplementGeometry
 from implementd.laws import BacksteppingGains, ClassicalGains, Gains, LawName, SteeringLimits
+from implementd.presets import load_presets, resolve_preset
 from implementd.supervisor import SupervisorThresholds
 from implementd.tomlread import Table, load_toml
 
@@ -72,6 +73,20 @@ class PathConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class SocketConfig:
+    socket: Path = Path("/run/implementd/control.sock")
+    idle_timeout: float = 30.0
+    max_clients: int = 8
+
+
+@dataclass(frozen=True, slots=True)
+class TelemetryConfig:
+    file: Path | None = None
+    max_bytes: int = 50_000_000
+    backups: int = 5
+
+
+@dataclass(frozen=True, slots=True)
 class DaemonConfig:
     source: Path | None
     gnss: GnssConfig
@@ -82,6 +97,10 @@ class DaemonConfig:
     path: PathConfig
     supervisor: SupervisorThresholds
     summary_interval: float = 1.0
+    control_socket: SocketConfig = field(default_factory=SocketConfig)
+    presets_dir: Path | None = None
+    state_file: Path | None = None
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
     @property
     def limits(self) -> SteeringLimits:
@@ -164,8 +183,29 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
         raise vt.fail("antenna", "each coordinate must be within 20 m of the rear axle")
     vt.finish()
 
-    control = _parse_control(root.table("control"))
-    implement = _parse_implement(root.table("implement"))
+    control_table = root.table("control")
+    control = _parse_control(control_table)
+    control_socket = SocketConfig(
+        socket=_resolve(base, control_table.string("socket", "/run/implementd/control.sock")),
+        idle_timeout=control_table.number("socket_idle_timeout", 30.0, low=0.1, high=3600.0, unit="s"),
+        max_clients=control_table.integer("socket_max_clients", 8, low=1, high=64),
+    )
+    control_table.finish()
+    implement_table = root.table("implement")
+    presets_dir = _resolve(base, implement_table.string("presets_dir", "implements"))
+    implement = _parse_implement(implement_table, presets_dir)
+
+    st = root.table("state")
+    state_file = _resolve(base, st.string("file")) if "file" in st else None
+    st.finish()
+
+    tt = root.table("telemetry")
+    telemetry = TelemetryConfig(
+        file=_resolve(base, tt.string("file")) if "file" in tt else None,
+        max_bytes=tt.integer("max_bytes", 50_000_000, low=100_000, high=10_000_000_000),
+        backups=tt.integer("backups", 5, low=0, high=100),
+    )
+    tt.finish()
 
     pt = root.table("path")
     path = PathConfig(
@@ -190,6 +230,10 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
         path=path,
         supervisor=supervisor,
         summary_interval=summary,
+        control_socket=control_socket,
+        presets_dir=presets_dir if presets_dir.is_dir() else None,
+        state_file=state_file,
+        telemetry=telemetry,
     )
 
 
@@ -211,11 +255,17 @@ def _parse_control(table: Table) -> ControlConfig:
         ),
         min_speed=table.number("min_speed", 0.05, low=0.0, low_open=True, high=5.0, unit="m/s"),
     )
-    table.finish()
     return control
 
 
-def _parse_implement(table: Table) -> ImplementGeometry:
+def _parse_implement(table: Table, presets_dir: Path) -> ImplementGeometry:
+    if "preset" in table:
+        for other in ("ts", "ty", "name", "description"):
+            if other in table:
+                raise table.fail(other, "give either implement.preset or the geometry, not both")
+        name = table.string("preset")
+        table.finish()
+        return resolve_preset(load_presets(presets_dir), name)
     implement = ImplementGeometry(
         ts=table.number("ts", -2.5, low=-20.0, high=20.0, unit="m"),
         ty=table.number("ty", -0.5, low=-20.0, high=20.0, unit="m"),
@@ -228,11 +278,12 @@ def _parse_implement(table: Table) -> ImplementGeometry:
 
 def _parse_supervisor(table: Table, gnss_rate: float) -> SupervisorThresholds:
     defaults = SupervisorThresholds()
-    qualities = (
-        frozenset(int(q) for q in table.numbers("fix_qualities"))
-        if "fix_qualities" in table
-        else defaults.fix_qualities
-    )
+    qualities = defaults.fix_qualities
+    if "fix_qualities" in table:
+        codes = table.numbers("fix_qualities")
+        if not all(code.is_integer() for code in codes):  # int() would truncate 4.5 to 4
+            raise table.fail("fix_qualities", f"must be GGA quality codes (integers), got {codes}")
+        qualities = frozenset(int(code) for code in codes)
     try:
         thresholds = SupervisorThresholds(
             gnss_period=1.0 / gnss_rate,
@@ -271,6 +322,8 @@ def _parse_supervisor(table: Table, gnss_rate: float) -> SupervisorThresholds:
             ),
         )
     except ConfigError as err:
+        if err.key.startswith(table.key("")):
+            raise  # from one of the table reads above: it names the dotted key already
         raise table.fail(err.key, err.reason) from err
     table.finish()
     return thresholds
