@@ -319,6 +319,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(decode)
     decode.set_defaults(handler=_cmd_gnss_decode)
 
+    from implementd import ctl as ctl_cli
+
+    ctl = sub.add_parser("ctl", help="control a running daemon over its socket")
+    ctl_cli.add_arguments(ctl)
+    ctl.set_defaults(handler=ctl_cli.run)
+
     run = sub.add_parser("run", help="run the steering daemon")
     run.add_argument("--config", required=True, help="daemon configuration TOML")
     run.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))

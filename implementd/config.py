@@ -131,6 +131,10 @@ def _resolve(base: Path, text: str) -> Path:
     return candidate if candidate.is_absolute() else base / candidate
 
 
+def _resolve_optional(base: Path, text: str) -> Path:
+    return Path("") if text == "" else _resolve(base, text)
+
+
 def parse_config(root: Table, base: Path) -> DaemonConfig:
     gt = root.table("gnss")
     gnss = GnssConfig(
@@ -186,8 +190,13 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
     control_table = root.table("control")
     control = _parse_control(control_table)
     control_socket = SocketConfig(
-        socket=_resolve(base, control_table.string("socket", "/run/implementd/control.sock")),
-        idle_timeout=control_table.number("socket_idle_timeout", 30.0, low=0.1, high=3600.0, unit="s"),
+        # "" disables the control socket (embedded use, tests)
+        socket=_resolve_optional(
+            base, control_table.string("socket", "/run/implementd/control.sock")
+        ),
+        idle_timeout=control_table.number(
+            "socket_idle_timeout", 30.0, low=0.1, high=3600.0, unit="s"
+        ),
         max_clients=control_table.integer("socket_max_clients", 8, low=1, high=64),
     )
     control_table.finish()
@@ -246,7 +255,7 @@ def _parse_control(table: Table) -> ControlConfig:
         kp=table.number("kp", matched.kp, low=0.0, low_open=True, high=100.0, unit="1/m^2"),
         kd=table.number("kd", matched.kd, low=0.0, low_open=True, high=100.0, unit="1/m"),
     )
-    control = ControlConfig(
+    return ControlConfig(
         rate=table.number("rate", 50.0, low=10.0, high=100.0, unit="Hz"),
         law=LawName(table.string("law", "backstepping", choices=LAW_NAMES)),
         gains=Gains(classical=classical, backstepping=backstepping),
@@ -255,7 +264,6 @@ def _parse_control(table: Table) -> ControlConfig:
         ),
         min_speed=table.number("min_speed", 0.05, low=0.0, low_open=True, high=5.0, unit="m/s"),
     )
-    return control
 
 
 def _parse_implement(table: Table, presets_dir: Path) -> ImplementGeometry:

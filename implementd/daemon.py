@@ -33,12 +33,16 @@ from structlog.typing import FilteringBoundLogger
 
 from implementd.canproto import load_protocol
 from implementd.config import DaemonConfig
+from implementd.control import ControlHandler
 from implementd.io.can_io import CanLink, CanSettings
+from implementd.io.control_server import ControlServer, ControlServerSettings
 from implementd.io.sd_notify import SdNotifier
 from implementd.io.serial_gnss import GnssSerialSource, SerialSettings
 from implementd.nmea import NmeaReceiver
 from implementd.path import Path, load_path
+from implementd.presets import load_presets
 from implementd.runtime import ControlCore, TickOutput
+from implementd.state import StateStore
 from implementd.supervisor import Mode
 
 _LATENESS_WINDOW = 4096
@@ -104,6 +108,36 @@ class Daemon:
                 smoothing_length=config.path.smoothing_length,
             )
         self.core = ControlCore(config, protocol, path)
+        self.presets = load_presets(config.presets_dir) if config.presets_dir is not None else {}
+        store = StateStore(config.state_file, logger=self.log) if config.state_file else None
+        self.control = ControlHandler(
+            self.core,
+            self.presets,
+            state_store=store,
+            path_loader=lambda file: load_path(
+                file, spacing=config.path.spacing, smoothing_length=config.path.smoothing_length
+            ),
+            audit=lambda cmd, fields: self.log.info("control_request", cmd=cmd, **fields),
+        )
+        outcome = self.control.restore()
+        self.log.info(
+            "state_restored" if outcome.applied else "state_not_restored", message=outcome.message
+        )
+        socket_path = config.control_socket.socket
+        self.control_server: ControlServer | None = (
+            ControlServer(
+                self.control,
+                ControlServerSettings(
+                    path=socket_path,
+                    idle_timeout=config.control_socket.idle_timeout,
+                    max_clients=config.control_socket.max_clients,
+                ),
+                clock=clock,
+                logger=self.log,
+            )
+            if str(socket_path) not in ("", ".")
+            else None
+        )
         self.nmea = NmeaReceiver(max_line_length=config.gnss.max_line_length)
         self.gnss = GnssSerialSource(
             SerialSettings(port=config.gnss.port, baudrate=config.gnss.baudrate),
@@ -170,6 +204,8 @@ class Daemon:
             for signum in (signal.SIGTERM, signal.SIGINT):
                 loop.add_signal_handler(signum, self.stop)
         await self.can.start()
+        if self.control_server is not None:
+            await self.control_server.start()
         self._tasks = [
             asyncio.create_task(self.gnss.run(), name="gnss"),
             asyncio.create_task(self._control_loop(), name="control"),
@@ -214,6 +250,8 @@ class Daemon:
 
     async def _shutdown(self) -> None:
         self.notifier.stopping(status=f"stopping: letting go (mode={self.core.mode.value})")
+        if self.control_server is not None:
+            await self.control_server.close()
         for task in self._tasks:
             if task.get_name() == "control":
                 task.cancel()

@@ -327,5 +327,9 @@ class ControlCore:
             return None
 
     @property
+    def fix_quality(self) -> int | None:
+        return self._fix_quality
+
+    @property
     def mode(self) -> Mode:
         return self.supervisor.mode

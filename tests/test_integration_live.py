@@ -27,9 +27,10 @@ pytestmark = pytest.mark.integration
 REPO = FilePath(__file__).resolve().parents[1]
 SCENARIO = REPO / "config" / "scenarios" / "live-short.toml"
 # The daemon and the simulator share one event loop here, on a 2-core machine that may be busy:
-# CAN staleness thresholds get headroom so that the tests are about driving and about the GNSS
-# bound, which keep their defaults (the CAN thresholds are unit-tested in test_supervisor).
-RELAXED = "encoder_max_age = 0.2\nspeed_max_age = 0.4\necu_max_age = 0.5"
+# CAN staleness thresholds get headroom (LiveSession's config gives encoder and speed some; the
+# ECU gets more here) so that the tests are about driving and about the GNSS bound, which keeps
+# its default (the CAN thresholds are unit-tested in test_supervisor and test_runtime).
+RELAXED = "ecu_max_age = 0.5"
 DRIVE = RELAXED + "\ngnss_late = 0.4"
 
 
@@ -169,3 +170,50 @@ def test_malformed_input_is_counted_and_ignored(tmp_path: FilePath) -> None:
     assert all(enabled for _, enabled, _ in engaged)
     assert recorder.ticks[-1][2] in (Mode.ENGAGED, Mode.READY, Mode.FAULT)
     assert daemon.stats.overruns <= 0.02 * daemon.stats.ticks
+
+
+def test_control_socket_changes_geometry_while_engaged(tmp_path: FilePath) -> None:
+    """An operator switches the implement at run time over the daemon's real control socket."""
+    import json
+
+    scenario = load_scenario(SCENARIO)
+
+    async def request(socket: FilePath, payload: dict[str, object]) -> dict[str, object]:
+        reader, writer = await asyncio.open_unix_connection(str(socket))
+        writer.write(json.dumps(payload).encode() + b"\n")
+        await writer.drain()
+        reply = json.loads(await reader.readline())
+        writer.close()
+        await writer.wait_closed()
+        assert isinstance(reply, dict)
+        return reply
+
+    async def main() -> tuple[dict[str, object], dict[str, object], dict[str, object], Mode]:
+        session = LiveSession.create(
+            scenario, scenario.runs[0], tmp_path, speed=1.0, config_extra=RELAXED
+        )
+        vehicle, daemon, _ = await start(session)
+        socket = session.config.control_socket.socket
+        await asyncio.sleep(0.5)
+        status = await request(socket, {"id": 1, "cmd": "status"})
+        change = await request(socket, {"id": 2, "cmd": "geometry", "ts": -2.0, "ty": -0.4})
+        refused = await request(socket, {"id": 3, "cmd": "geometry", "ts": 19.0, "ty": 19.0})
+        await asyncio.sleep(0.2)
+        mode = session.daemon.core.mode
+        implement = session.daemon.core.settings.implement
+        await finish(session, vehicle, daemon)
+        assert (implement.ts, implement.ty) == (-2.0, -0.4)
+        return status, change, refused, mode
+
+    status, change, refused, mode = asyncio.run(main())
+    assert status["ok"]
+    assert status["mode"] == "engaged"
+    assert change["ok"], change
+    tool_error = change["tool_error"]
+    assert isinstance(tool_error, dict)
+    assert {"y_t_old", "y_t_new"} <= tool_error.keys()
+    assert not refused["ok"]
+    error = refused["error"]
+    assert isinstance(error, dict)
+    assert error["code"] == "h5_violated"
+    assert mode is Mode.ENGAGED  # a valid change while engaged does not drop out

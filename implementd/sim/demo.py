@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -54,6 +55,7 @@ def write_daemon_config(
     scenario: Scenario,
     run: Run,
     control_rate: float,
+    control_socket: FilePath | None = None,
     extra: str = "",
 ) -> None:
     """A daemon configuration matching the scenario's vehicle and the run's law and implement."""
@@ -86,6 +88,7 @@ k_theta = {gains.backstepping.k_theta}
 kp = {gains.classical.kp}
 kd = {gains.classical.kd}
 tool_error = "{scenario.tool_error}"
+socket = "{control_socket or ""}"
 
 [implement]
 ts = {run.implement.ts}
@@ -153,6 +156,11 @@ class LiveSession:
         write_path_csv(scenario.path, path_file, datum)
         serial_link = workdir / "gnss-tty"
         config_file = workdir / "implementd.toml"
+        # AF_UNIX paths are limited to 107 bytes: pytest's tmp_path may be longer.
+        socket_dir = (
+            workdir if len(str(workdir)) < 80 else FilePath(tempfile.mkdtemp(prefix="impd-"))
+        )
+        control_socket = socket_dir / "control.sock"
         write_daemon_config(
             config_file,
             serial_link=serial_link,
@@ -162,6 +170,7 @@ class LiveSession:
             scenario=scenario,
             run=run,
             control_rate=control_rate or scenario.control_rate,
+            control_socket=control_socket,
             extra=config_extra,
         )
         config = load_config(config_file)
