@@ -4,6 +4,7 @@ supervisor thresholds."""
 from __future__ import annotations
 
 import math
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
@@ -107,8 +108,14 @@ def test_empty_file_gives_the_example_files_values(tmp_path: Path) -> None:
     # the example documents each key with its default: an empty file must mean the same thing
     example = load_config(EXAMPLE)
     empty = load(tmp_path, "")
+    # the presets directory defaults to implements/ beside the file, None when there is none
+    assert example.presets_dir == REPO / "config" / "implements"
+    assert empty.presets_dir is None
     assert replace(empty, source=None) == replace(
-        example, source=None, implement=replace(example.implement, description="")
+        example,
+        source=None,
+        implement=replace(example.implement, description=""),
+        presets_dir=None,
     )
 
 
@@ -175,7 +182,18 @@ summary_interval = 5.0
 
 # ---- errors naming the key ----------------------------------------------------------------------
 
-TABLES = ["gnss", "can", "vehicle", "control", "implement", "path", "supervisor", "logging"]
+TABLES = [
+    "gnss",
+    "can",
+    "vehicle",
+    "control",
+    "implement",
+    "path",
+    "supervisor",
+    "logging",
+    "state",
+    "telemetry",
+]
 
 
 @pytest.mark.parametrize("table", TABLES)
@@ -223,6 +241,15 @@ WRONG_TYPES = [
     ("control", "kd", '"x"'),
     ("control", "tool_error", '"guess"'),
     ("control", "min_speed", "false"),
+    ("control", "socket", "5"),
+    ("control", "socket_idle_timeout", '"30"'),
+    ("control", "socket_max_clients", "8.5"),
+    ("implement", "presets_dir", "1"),
+    ("implement", "preset", "3"),
+    ("state", "file", "true"),
+    ("telemetry", "file", "1"),
+    ("telemetry", "max_bytes", "1.5e6"),
+    ("telemetry", "backups", '"5"'),
     ("implement", "ts", '"-2.5"'),
     ("implement", "ty", "true"),
     ("implement", "name", "3"),
@@ -286,6 +313,13 @@ OUT_OF_RANGE = [
     ("control", "kd", "-1.0"),
     ("control", "min_speed", "0.0"),
     ("control", "min_speed", "5.5"),
+    ("control", "socket_idle_timeout", "0.05"),
+    ("control", "socket_idle_timeout", "4000.0"),
+    ("control", "socket_max_clients", "0"),
+    ("control", "socket_max_clients", "65"),
+    ("telemetry", "max_bytes", "1000"),
+    ("telemetry", "backups", "-1"),
+    ("telemetry", "backups", "101"),
     ("implement", "ts", "-20.5"),
     ("implement", "ty", "21.0"),
     ("path", "spacing", "0.001"),
@@ -372,6 +406,43 @@ def test_relative_paths_resolve_against_the_config_directory(
     assert config.path.file == base / ".." / "fields" / "north.csv"
     assert config.path.file is not None
     assert config.path.file.resolve() == (tmp_path / "etc" / "fields" / "north.csv").resolve()
+
+
+def test_control_socket_state_and_telemetry_paths(tmp_path: Path) -> None:
+    config = load(
+        tmp_path,
+        '[control]\nsocket = "run/ctl.sock"\n[state]\nfile = "state.json"\n'
+        '[telemetry]\nfile = "/var/log/t.csv"\nmax_bytes = 200000\nbackups = 0\n',
+    )
+    base = tmp_path.resolve()
+    assert config.control_socket.socket == base / "run" / "ctl.sock"
+    assert config.state_file == base / "state.json"
+    assert config.telemetry.file == Path("/var/log/t.csv")
+    assert (config.telemetry.max_bytes, config.telemetry.backups) == (200_000, 0)
+    defaults = load(tmp_path, "")
+    assert defaults.control_socket.socket == Path("/run/implementd/control.sock")
+    assert defaults.state_file is None
+    assert defaults.telemetry.file is None
+    assert str(load(tmp_path, '[control]\nsocket = ""\n').control_socket.socket) in ("", ".")
+
+
+def test_implement_preset(tmp_path: Path) -> None:
+    presets = REPO / "config" / "implements"
+    config = load(tmp_path, f'[implement]\npresets_dir = "{presets}"\npreset = "front-hoe"\n')
+    assert config.presets_dir == presets
+    # the preset file, read here with tomllib
+    with (presets / "front-hoe.toml").open("rb") as handle:
+        raw = tomllib.load(handle)
+    assert config.implement == ImplementGeometry(
+        raw["ts"], raw["ty"], raw["name"], raw["description"]
+    )
+    err = error(tmp_path, f'[implement]\npresets_dir = "{presets}"\npreset = "plough"\n')
+    assert err.key == "implement.preset"
+    assert "front-hoe" in err.reason  # the known ones are listed
+    err = error(
+        tmp_path, f'[implement]\npresets_dir = "{presets}"\npreset = "front-hoe"\nts = 1.0\n'
+    )
+    assert err.key == "implement.ts"
 
 
 def test_absolute_and_home_paths(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
