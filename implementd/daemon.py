@@ -320,6 +320,10 @@ class Daemon:
         """
         while True:
             await asyncio.sleep(0.1)
+            # The missing-frames watchdog is independent of the Notifier: a receive thread that
+            # died silently shows as no frames at all (logged by the link on each change); the
+            # inputs then go stale and the supervisor lets go.
+            self.can.watchdog(self.clock())
             if self.can.failed or not self.can.is_open:
                 self.log.warning("can_link_reopening", error=self.can.last_error)
                 if await self.can.reopen():
