@@ -11,6 +11,7 @@ records what produced the file (law, implement geometry, scenario, seed).
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from collections.abc import Iterable, Mapping
@@ -115,19 +116,31 @@ class Telemetry:
     columns: Mapping[str, NDArray[np.float64]]
     segments: tuple[str, ...]
     extra: Mapping[str, tuple[str, ...]]
+    partial_line: bool = False
+    """True when an unterminated last line (a write cut short by a crash) was dropped."""
 
     def __len__(self) -> int:
         return len(self.segments)
 
 
 def read_telemetry(file: str | Path) -> Telemetry:
-    """Read a telemetry CSV (the simulator's or the daemon's; extra trailing columns are kept)."""
+    """Read a telemetry CSV (the simulator's or the daemon's; extra trailing columns are kept).
+
+    An unterminated last line is dropped (``Telemetry.partial_line``): a crash can cut the
+    last write of a daemon's file short.
+    """
     source = Path(file)
     try:
-        handle = source.open(encoding="utf-8", newline="")
-    except OSError as err:
-        raise TelemetryError(f"{source}: cannot be read: {err.strerror or err}") from err
-    with handle:
+        text = source.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        reason = err.strerror if isinstance(err, OSError) else None
+        raise TelemetryError(f"{source}: cannot be read: {reason or err}") from err
+    # Every writer ends each line with a newline: text after the last one (or NUL padding, as a
+    # power cut can leave on some file systems) is a line cut short by a crash, not a row.
+    text = text.rstrip("\x00")
+    complete = text[: text.rfind("\n") + 1]
+    partial_line = bool(complete.strip()) and len(complete) < len(text)
+    with io.StringIO(complete, newline="") as handle:
         reader = csv.reader(handle)
         header = next(reader, None)
         if header is None or tuple(header[: len(TELEMETRY_HEADER)]) != TELEMETRY_HEADER:
@@ -167,4 +180,5 @@ def read_telemetry(file: str | Path) -> Telemetry:
         columns={name: np.asarray(values, dtype=float) for name, values in data.items()},
         segments=tuple(segments),
         extra={name: tuple(values) for name, values in extra.items()},
+        partial_line=partial_line,
     )

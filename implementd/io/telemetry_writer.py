@@ -1,0 +1,503 @@
+"""The daemon's telemetry file: one row per control tick, rotated by size, flushed off the loop.
+
+Theory of operation
+-------------------
+Rows. :func:`row_from_tick` turns one tick (:class:`~implementd.runtime.TickOutput`) into the
+simulator's telemetry row (:mod:`implementd.telemetry`: SI units, angles in radians) plus two
+columns, ``mode`` (the supervisor's mode) and ``fault`` (the first active fault, in the order of
+:class:`~implementd.supervisor.Fault`, or empty). Unlike the simulator's, a daemon's file holds
+what the daemon *believed*, not ground truth: ``x``, ``y``, ``psi`` and ``v`` are the estimated
+pose and speed of O at the tick, ``s``, ``lat_err``, ``ang_err`` and ``curvature`` its
+projection onto the path, and ``tool_err`` the implement's lateral error y_T from the
+projection of the *estimated* T (the law's y_T when T could not be projected). ``delta_cmd`` is
+the commanded angle while the command is enabled and empty otherwise; ``delta_meas`` the
+encoder's. A value the daemon did not have (no pose yet, no match) is an empty field, never
+``nan``. ``implementd report`` reads these files like the simulator's (extra columns are kept
+in ``Telemetry.extra``).
+
+Never block the control loop. :meth:`TelemetryWriter.write` only formats the line and appends
+it to a bounded in-memory queue (the oldest lines are dropped, and counted, if the disk stalls
+for longer than the queue holds). :meth:`TelemetryWriter.run`, a task on the same loop, hands
+the queued lines every ``flush_interval`` seconds to one dedicated worker thread, which writes
+them, flushes and ``os.fsync``\\ s the file: a crash or power cut loses at most the last
+``flush_interval`` (plus one flush's duration) of rows. One worker thread keeps batches in
+order; it is the only code that touches the file.
+
+Rotation, like logrotate's: before a line would take the file past ``max_bytes``, the file is
+closed and renamed ``file`` -> ``file.1`` -> ... -> ``file.<backups>`` (the oldest falls off; with
+``backups = 0`` the file is just replaced), and a new ``file`` is started with the header, so
+every file is readable on its own. Each daemon start also begins a new file (an existing
+non-empty ``file`` is rotated first): the ``t`` column restarts at 0 with every run. An optional
+``meta`` mapping is written as the ``<file>.meta.json`` sidecar of every file and rotated with it.
+
+Errors. A write that fails (disk full, read-only remount, directory gone) is counted and logged
+and never raised into the loop; the file is truncated back to its last fsync'ed size (so no
+half-written line is left in it), reopened on the next flush, and the lines of the failed
+batch are counted as lost. A crash can still leave a partial last line; :func:`read_telemetry`
+drops an unterminated last line.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import csv
+import errno
+import io
+import json
+import math
+import os
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import astuple
+from pathlib import Path
+from typing import Any, TypedDict
+
+import structlog
+from structlog.typing import FilteringBoundLogger
+
+from implementd.errors import ConfigError
+from implementd.estimation import PoseEstimate
+from implementd.path import MatchStatus
+from implementd.runtime import TickOutput
+from implementd.supervisor import Fault
+from implementd.telemetry import TELEMETRY_HEADER, TelemetryRow, meta_path
+
+__all__ = [
+    "DAEMON_TELEMETRY_HEADER",
+    "TelemetryTap",
+    "TelemetryWriter",
+    "TelemetryWriterStats",
+    "first_fault",
+    "format_line",
+    "row_from_tick",
+]
+
+DAEMON_TELEMETRY_HEADER: tuple[str, ...] = (*TELEMETRY_HEADER, "mode", "fault")
+
+ESTIMATES_NOTE = (
+    "daemon telemetry: x, y, psi, v, s, lat_err, ang_err, curvature and tool_err are the "
+    "daemon's estimates (GNSS + dead reckoning), not ground truth"
+)
+
+_MIN_MAX_BYTES = 512
+_NAN = math.nan
+
+
+# --------------------------------------------------------------------------------------------
+# Rows (pure)
+
+
+def first_fault(faults: frozenset[Fault]) -> str:
+    """The first active fault in :class:`Fault` order (as CTRL_STATUS reports it), or ""."""
+    for candidate in Fault:
+        if candidate in faults:
+            return candidate.value
+    return ""
+
+
+def _number(value: float | None) -> float:
+    return _NAN if value is None or not math.isfinite(value) else value
+
+
+def _optional(value: float | None) -> float | None:
+    return None if value is None or not math.isfinite(value) else value
+
+
+def row_from_tick(
+    output: TickOutput,
+    now: float,
+    t0: float,
+    *,
+    estimate: PoseEstimate | None = None,
+    segment: str = "",
+) -> tuple[TelemetryRow, str, str]:
+    """One tick as a telemetry row (the daemon's estimates), its mode and its first fault.
+
+    ``now`` is the tick's time and ``t0`` the start (``t = now - t0``), monotonic seconds.
+    ``estimate`` is the pose estimate the tick used (``TickOutput`` does not carry it:
+    ``core.estimator.predict(output.decision.at)`` gives the same one); without it ``x``, ``y``,
+    ``psi`` and ``v`` are unknown. Unknown numbers are NaN in the row (written as empty fields by
+    :func:`format_line`); optional ones (``tool_err``, ``delta_cmd``) are None.
+    """
+    result = output.result
+    match = result.match if result is not None else None
+    tool: float | None = None
+    if result is not None:
+        tool_match = result.tool_match
+        if tool_match is not None and tool_match.status is MatchStatus.ON_PATH:
+            tool = tool_match.lateral
+        elif result.command is not None:
+            tool = result.command.diagnostics.tool_lateral
+    pose = estimate.pose if estimate is not None else None
+    row = TelemetryRow(
+        t=now - t0,
+        s=_number(match.s if match is not None else None),
+        segment=segment,
+        x=_number(pose.x if pose is not None else None),
+        y=_number(pose.y if pose is not None else None),
+        psi=_number(pose.yaw if pose is not None else None),
+        lat_err=_number(match.lateral if match is not None else None),
+        ang_err=_number(match.angular if match is not None else None),
+        curvature=_number(match.curvature if match is not None else None),
+        tool_err=_optional(tool),
+        delta_cmd=_optional(output.angle) if output.enabled else None,
+        delta_meas=_number(output.measured_angle),
+        v=_number(estimate.speed if estimate is not None else None),
+    )
+    return row, output.decision.mode.value, first_fault(output.decision.faults)
+
+
+def format_line(row: TelemetryRow, mode: str, fault: str) -> str:
+    """The CSV line (with its newline) for :data:`DAEMON_TELEMETRY_HEADER`; NaN -> empty."""
+    fields = [
+        "" if isinstance(value, float) and not math.isfinite(value) else text
+        for value, text in zip(astuple(row), row.as_csv(), strict=True)
+    ]
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerow([*fields, mode, fault])
+    return buffer.getvalue()
+
+
+def _header_bytes() -> bytes:
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerow(DAEMON_TELEMETRY_HEADER)
+    return buffer.getvalue().encode("utf-8")
+
+
+# --------------------------------------------------------------------------------------------
+# The writer
+
+
+class TelemetryWriterStats(TypedDict):
+    """A snapshot of :attr:`TelemetryWriter.stats` (counts of rows unless said otherwise)."""
+
+    file: str
+    rows_queued: int  # accepted by write()
+    rows_written: int  # written and fsync'ed
+    rows_dropped: int  # pushed out of a full queue, or written after close()
+    rows_lost: int  # in a batch whose write failed
+    pending: int  # queued, not yet handed to the worker
+    write_errors: int
+    rotations: int
+    flushes: int
+    max_flush_seconds: float
+    last_error: str | None
+
+
+def _rotated(file: Path, index: int) -> Path:
+    return file if index == 0 else file.with_name(f"{file.name}.{index}")
+
+
+class TelemetryWriter:
+    """Buffers telemetry lines on the loop and writes them from one worker thread. See module."""
+
+    def __init__(
+        self,
+        file: str | os.PathLike[str],
+        *,
+        max_bytes: int,
+        backups: int,
+        flush_interval: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+        max_pending: int = 65_536,
+        meta: Mapping[str, Any] | None = None,
+        logger: FilteringBoundLogger | None = None,
+    ) -> None:
+        if isinstance(max_bytes, bool) or not isinstance(max_bytes, int):
+            raise ConfigError("telemetry.max_bytes", f"must be an integer, got {max_bytes!r}")
+        if max_bytes < _MIN_MAX_BYTES:
+            raise ConfigError(
+                "telemetry.max_bytes", f"must be >= {_MIN_MAX_BYTES} bytes, got {max_bytes}"
+            )
+        if isinstance(backups, bool) or not isinstance(backups, int) or backups < 0:
+            raise ConfigError("telemetry.backups", f"must be an integer >= 0, got {backups!r}")
+        if not (math.isfinite(flush_interval) and 0.0 < flush_interval <= 60.0):
+            raise ConfigError(
+                "telemetry.flush_interval", f"must be in (0, 60] s, got {flush_interval!r}"
+            )
+        if isinstance(max_pending, bool) or not isinstance(max_pending, int) or max_pending < 1:
+            raise ConfigError("telemetry.max_pending", f"must be >= 1, got {max_pending!r}")
+        self._file = Path(file)
+        self._max_bytes = max_bytes
+        self._backups = backups
+        self._flush_interval = float(flush_interval)
+        self._clock = clock
+        self._meta = dict(meta) if meta is not None else None
+        self._log: FilteringBoundLogger = (
+            logger if logger is not None else structlog.get_logger(__name__)
+        )
+        self._header = _header_bytes()
+        self._pending: deque[str] = deque(maxlen=max_pending)
+        self._wake = asyncio.Event()
+        self._next_flush_at = -math.inf
+        self._accepting = True
+        self._executor: ThreadPoolExecutor | None = None
+        # Worker-side state: touched only by the worker thread, under _io_lock.
+        self._io_lock = threading.Lock()
+        self._handle: io.BufferedWriter | None = None
+        self._size = 0
+        self._durable_size = 0
+        self._started = False
+        self._closed_file = False
+        # Counters (ints: written by one thread, read by the other).
+        self._rows_queued = 0
+        self._rows_written = 0
+        self._rows_dropped = 0
+        self._rows_lost = 0
+        self._write_errors = 0
+        self._logged_errors = 0
+        self._rotations = 0
+        self._flushes = 0
+        self._max_flush = 0.0
+        self._last_error: str | None = None
+
+    # -- loop side --------------------------------------------------------------------------
+
+    @property
+    def file(self) -> Path:
+        return self._file
+
+    @property
+    def flush_interval(self) -> float:
+        return self._flush_interval
+
+    @property
+    def stats(self) -> TelemetryWriterStats:
+        return TelemetryWriterStats(
+            file=str(self._file),
+            rows_queued=self._rows_queued,
+            rows_written=self._rows_written,
+            rows_dropped=self._rows_dropped,
+            rows_lost=self._rows_lost,
+            pending=len(self._pending),
+            write_errors=self._write_errors,
+            rotations=self._rotations,
+            flushes=self._flushes,
+            max_flush_seconds=self._max_flush,
+            last_error=self._last_error,
+        )
+
+    def write(self, row: TelemetryRow, mode: str, fault: str, now: float) -> None:
+        """Queue one row; never blocks, never raises for a full queue (the oldest row goes)."""
+        if not self._accepting:
+            self._rows_dropped += 1
+            return
+        if len(self._pending) == self._pending.maxlen:
+            self._rows_dropped += 1
+        self._pending.append(format_line(row, mode, fault))
+        self._rows_queued += 1
+        if now >= self._next_flush_at:
+            self._wake.set()
+
+    async def run(self) -> None:
+        """Flush every ``flush_interval`` until cancelled; then flush what is left and close."""
+        try:
+            while True:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._wake.wait(), self._flush_interval)
+                self._wake.clear()
+                await self.flush()
+        except asyncio.CancelledError:
+            await self.close()
+            raise
+
+    async def flush(self) -> None:
+        """Hand the queued lines to the worker now and wait until they are written or failed."""
+        loop = asyncio.get_running_loop()
+        lines = list(self._pending)
+        self._pending.clear()
+        self._next_flush_at = self._clock() + self._flush_interval
+        if not lines and self._started:
+            return
+        errors = self._write_errors
+        await loop.run_in_executor(self._worker(), self._write_batch, lines)
+        self._log_errors(errors)
+
+    async def close(self) -> None:
+        """Stop accepting rows, write what is queued, close the file and the worker thread."""
+        if self._closed_file:
+            return
+        self._accepting = False
+        loop = asyncio.get_running_loop()
+        lines = list(self._pending)
+        self._pending.clear()
+        errors = self._write_errors
+        await asyncio.shield(loop.run_in_executor(self._worker(), self._finish, lines))
+        self._log_errors(errors)
+        executor, self._executor = self._executor, None
+        if executor is not None:
+            executor.shutdown(wait=False)
+
+    def _worker(self) -> ThreadPoolExecutor:
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="telemetry")
+        return self._executor
+
+    def _log_errors(self, before: int) -> None:
+        if self._write_errors == before:
+            return
+        # 1st, 2nd, 4th, 8th... error: a full disk is visible without flooding the journal.
+        for count in range(before + 1, self._write_errors + 1):
+            if count & (count - 1) == 0:
+                self._log.error(
+                    "telemetry_write_failed",
+                    file=str(self._file),
+                    error=self._last_error,
+                    errors=self._write_errors,
+                    rows_lost=self._rows_lost,
+                )
+                break
+
+    # -- worker side ------------------------------------------------------------------------
+
+    def _finish(self, lines: list[str]) -> None:
+        self._write_batch(lines)
+        with self._io_lock:
+            self._close_handle()
+            self._closed_file = True
+
+    def _write_batch(self, lines: list[str]) -> None:
+        began = self._clock()
+        with self._io_lock:
+            if self._closed_file:
+                self._rows_dropped += len(lines)
+                return
+            done = 0  # lines of this batch that are on disk (fsync'ed)
+            unsynced = 0
+            try:
+                handle = self._open()
+                for line in lines:
+                    data = line.encode("utf-8")
+                    if self._size + len(data) > self._max_bytes and self._size > len(self._header):
+                        self._sync(handle)
+                        done += unsynced
+                        unsynced = 0
+                        self._rotate()
+                        handle = self._open()
+                    handle.write(data)
+                    self._size += len(data)
+                    unsynced += 1
+                self._sync(handle)
+                done += unsynced
+            except OSError as err:
+                self._write_errors += 1
+                self._last_error = f"{type(err).__name__}: {err}"
+                self._recover()
+            finally:
+                self._rows_written += done
+                self._rows_lost += len(lines) - done
+                self._flushes += 1
+                self._max_flush = max(self._max_flush, self._clock() - began)
+
+    def _open(self) -> io.BufferedWriter:
+        if self._handle is not None:
+            return self._handle
+        file = self._file
+        file.parent.mkdir(parents=True, exist_ok=True)
+        if not self._started:
+            # Each start begins a new file; the previous run's becomes file.1.
+            with contextlib.suppress(FileNotFoundError):
+                if file.stat().st_size > 0:
+                    self._rotate()
+            self._started = True
+        handle = open(file, "ab")  # noqa: SIM115 - kept open across batches
+        self._handle = handle
+        self._size = self._durable_size = handle.seek(0, io.SEEK_END)
+        if self._size == 0:
+            handle.write(self._header)
+            self._size = len(self._header)
+            self._sync(handle)
+            if self._meta is not None:
+                self._write_meta()
+            self._sync_directory()
+        return handle
+
+    def _sync(self, handle: io.BufferedWriter) -> None:
+        handle.flush()
+        try:
+            os.fsync(handle.fileno())
+        except OSError as err:
+            if err.errno != errno.EINVAL:  # EINVAL: a file that cannot be synced (/dev/null)
+                raise
+        self._durable_size = self._size
+
+    def _write_meta(self) -> None:
+        text = json.dumps({**(self._meta or {}), "note": ESTIMATES_NOTE}, indent=2, sort_keys=True)
+        with open(meta_path(self._file), "w", encoding="utf-8") as handle:
+            handle.write(text + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+
+    def _sync_directory(self) -> None:
+        # Makes a new or renamed file's directory entry durable (power loss after rotation).
+        with contextlib.suppress(OSError):
+            fd = os.open(self._file.parent, os.O_RDONLY | os.O_DIRECTORY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+
+    def _rotate(self) -> None:
+        self._close_handle()
+        file = self._file
+        if self._backups == 0:
+            for victim in (file, meta_path(file)):
+                with contextlib.suppress(FileNotFoundError):
+                    victim.unlink()
+        else:
+            for index in range(self._backups - 1, -1, -1):
+                source, target = _rotated(file, index), _rotated(file, index + 1)
+                for a, b in ((source, target), (meta_path(source), meta_path(target))):
+                    with contextlib.suppress(FileNotFoundError):
+                        os.replace(a, b)
+        self._sync_directory()
+        self._rotations += 1
+
+    def _close_handle(self) -> None:
+        handle, self._handle = self._handle, None
+        if handle is not None:
+            with contextlib.suppress(OSError):
+                handle.close()
+
+    def _recover(self) -> None:
+        # Whatever reached the file after the last fsync may end in half a line: cut it off.
+        self._close_handle()
+        if self._started:
+            with contextlib.suppress(OSError):
+                os.truncate(self._file, self._durable_size)
+        self._size = self._durable_size
+
+
+class TelemetryTap:
+    """The daemon's ``on_tick`` callback: each tick's row into a :class:`TelemetryWriter`.
+
+    ``predict`` is ``core.estimator.predict``: called with the tick's time, right after the
+    tick and before any new input is processed, it returns the estimate the tick used.
+    ``t0`` defaults to the first tick's time.
+    """
+
+    def __init__(
+        self,
+        writer: TelemetryWriter,
+        predict: Callable[[float], PoseEstimate | None],
+        *,
+        t0: float | None = None,
+        segment: str = "",
+    ) -> None:
+        self._writer = writer
+        self._predict = predict
+        self._t0 = t0
+        self._segment = segment
+
+    def __call__(self, output: TickOutput) -> None:
+        now = output.decision.at
+        if self._t0 is None:
+            self._t0 = now
+        row, mode, fault = row_from_tick(
+            output, now, self._t0, estimate=self._predict(now), segment=self._segment
+        )
+        self._writer.write(row, mode, fault, now)
