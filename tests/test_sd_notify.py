@@ -466,6 +466,7 @@ def test_paced_by_the_daemon_control_loop(tmp_path: Path) -> None:
         text = text.replace('interface = "socketcan"', 'interface = "virtual"')
         text = text.replace('"../dbc/implementd.dbc"', f'"{root / "dbc" / "implementd.dbc"}"')
         text = text.replace('"/dev/ttyUSB0"', f'"{os.ttyname(slave)}"')
+        text = text.replace('socket = "/run/implementd/control.sock"', 'socket = ""')
         config_file = tmp_path / "implementd.toml"
         config_file.write_text(text)
         server = _server(str(tmp_path / "notify"))
