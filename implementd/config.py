@@ -9,6 +9,7 @@ configuration file. An unknown key, a wrong type or an out-of-range value fails 
 from __future__ import annotations
 
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -205,7 +206,14 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
     implement = _parse_implement(implement_table, presets_dir)
 
     st = root.table("state")
-    state_file = _resolve(base, st.string("file")) if "file" in st else None
+    if "file" in st:
+        state_file: Path | None = _resolve_optional(base, st.string("file"))
+        if state_file == Path(""):
+            state_file = None
+    else:
+        # Under systemd, StateDirectory= gives the daemon its own persistent directory.
+        state_dir = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+        state_file = Path(state_dir) / "state.json" if state_dir else None
     st.finish()
 
     tt = root.table("telemetry")
