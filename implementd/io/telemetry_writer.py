@@ -366,6 +366,8 @@ class TelemetryWriter:
             if self._closed_file:
                 self._rows_dropped += len(lines)
                 return
+            if not lines and self._started:
+                return
             done = 0  # lines of this batch that are on disk (fsync'ed)
             unsynced = 0
             try:
