@@ -1,0 +1,468 @@
+#!/usr/bin/env python3
+"""Per-call cost of the sans-IO pieces on the daemon's hot paths, in microseconds.
+
+What is timed (each a real object fed real inputs, as the daemon feeds them):
+
+- ``PathTracker.project`` on meandering paths of 10^3 and 10^5 resampled points (the fixes of
+  ``bench_projection.py``: one every 1.5 cm, 0.3 m off the path, 2 cm noise);
+- each law through ``laws.compute_command`` (mid-curve deviations, formula y_T and exact y_T);
+- ``CanProtocol.encode_setpoint`` (cantools-strict encode + CRC-8) and ``CanReceiver.accept``
+  of a STEER_ANGLE_SENSOR frame (decode, CRC, counter, range);
+- ``NmeaReceiver.feed`` of one GGA + HDT pair (framing, checksum, decode);
+- ``geodesy.geodetic_to_enu`` (pymap3d) of one GGA position;
+- ``ControlCore.on_gnss`` of one epoch's GGA + HDT events (geodesy, jump check, pairing,
+  estimator);
+- ``ControlCore.tick`` of an engaged core on a 500 m straight (estimator -> projection of O and
+  T -> law -> supervisor -> STEER_CMD), fed encoder/speed/ECU frames and 20 Hz GNSS between
+  ticks (not timed), like ``tests/test_runtime.py``'s World.
+
+Each row: the median and minimum over ``--repeats`` batches of the per-call time (a batch of
+``--number`` calls timed with ``perf_counter_ns``), and the p99 of single calls timed one by one
+(which includes the ~0.05 us of the timer itself). ``ControlCore.tick, 10 ms apart`` times the
+same tick with a 10 ms sleep before each call, as the daemon runs it at 100 Hz: the gap lets
+other work evict its code and data from the caches, which the back-to-back rows never see.
+Prints the machine context (Python, cores, load average at start and end): numbers taken while
+other processes load the machine are slower, look at the minimum column then.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path as FsPath
+
+import numpy as np
+
+ROOT = FsPath(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+from bench_projection import follow_points, meander  # noqa: E402
+
+from implementd.canproto import CanReceiver, RollingCounter, load_protocol  # noqa: E402
+from implementd.config import load_config  # noqa: E402
+from implementd.estimation import Pose2D, antenna_from_rear_axle  # noqa: E402
+from implementd.geodesy import Datum, enu_to_geodetic, geodetic_to_enu  # noqa: E402
+from implementd.geometry import ImplementGeometry  # noqa: E402
+from implementd.laws import (  # noqa: E402
+    ControlGeometry,
+    Deviation,
+    Gains,
+    LawName,
+    Measurement,
+    SteeringLimits,
+    compute_command,
+)
+from implementd.nmea import GgaFix, NmeaReceiver, format_gga, format_hdt  # noqa: E402
+from implementd.path import Path, PathTracker  # noqa: E402
+from implementd.runtime import ControlCore  # noqa: E402
+from implementd.supervisor import Mode  # noqa: E402
+
+DBC = ROOT / "dbc" / "implementd.dbc"
+DATUM = Datum(45.7597, 3.1106, 400.0)
+
+
+def machine_context() -> str:
+    load = os.getloadavg()
+    return (
+        f"python {platform.python_version()} ({sys.executable}), {os.cpu_count()} cores, "
+        f"{platform.machine()}, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
+    )
+
+
+class Row:
+    def __init__(self, name: str, median: float, minimum: float, p99: float, note: str) -> None:
+        self.name, self.median, self.minimum, self.p99, self.note = (
+            name,
+            median,
+            minimum,
+            p99,
+            note,
+        )
+
+
+def measure(
+    name: str,
+    call: Callable[[int], object],
+    *,
+    number: int,
+    repeats: int,
+    note: str = "",
+    setup: Callable[[int], object] | None = None,
+) -> Row:
+    """Time ``call(i)`` for i = 0, 1, 2, ...; ``setup(i)`` (not timed) runs before each call."""
+    ns = time.perf_counter_ns
+    i = 0
+    batches: list[float] = []
+    for _ in range(repeats):
+        if setup is None:
+            t0 = ns()
+            for _ in range(number):
+                call(i)
+                i += 1
+            batches.append((ns() - t0) / number / 1e3)
+        else:
+            total = 0
+            for _ in range(number):
+                setup(i)
+                t0 = ns()
+                call(i)
+                total += ns() - t0
+                i += 1
+            batches.append(total / number / 1e3)
+    singles: list[int] = []
+    for _ in range(number * 2):
+        if setup is not None:
+            setup(i)
+        t0 = ns()
+        call(i)
+        singles.append(ns() - t0)
+        i += 1
+    p99 = float(np.percentile(np.asarray(singles, dtype=float), 99)) / 1e3
+    return Row(name, statistics.median(batches), min(batches), p99, note)
+
+
+# -- the pieces ---------------------------------------------------------------------------------
+
+
+def projection_rows(args: argparse.Namespace) -> list[Row]:
+    rows = []
+    for n in (1_000, 100_000):
+        path = Path.from_enu(meander(n, 0.1), spacing=0.1, smoothing_length=4.0)
+        steps = args.number * (args.repeats + 3)
+        points = follow_points(path, steps, 0.015, seed=n)
+        tracker = PathTracker(path)
+        tracker.project(*points[0])
+        project = tracker.project
+
+        def call(i: int, project: Callable[..., object] = project, pts: list = points) -> object:
+            return project(*pts[1 + i])
+
+        rows.append(
+            measure(
+                f"PathTracker.project, {len(path.s)} points",
+                call,
+                number=args.number,
+                repeats=args.repeats,
+                note="1.5 cm steps",
+            )
+        )
+        if tracker.last is None or tracker.last.relocalised:
+            raise RuntimeError("the tracker lost the path during the benchmark")
+    return rows
+
+
+def law_rows(args: argparse.Namespace) -> list[Row]:
+    geometry = ControlGeometry(1.2, ImplementGeometry(-2.5, -0.5, "rear-weeder"))
+    gains = Gains.paper()
+    limits = SteeringLimits(max_angle=math.radians(30.0))
+    meas = Measurement(speed=0.75, steering_angle=0.1)
+    rows = []
+    for tool in (None, -0.45):
+        dev = Deviation(
+            lateral=0.08, angular=0.03, curvature=0.1, curvature_rate=0.0, tool_lateral=tool
+        )
+        for law in LawName:
+            command = compute_command(law, dev, geometry, gains, limits, meas)
+            if command.angle is None:
+                raise RuntimeError(f"{law} cannot command: {command.cannot_command}")
+
+            def call(_: int, law: LawName = law, dev: Deviation = dev) -> object:
+                return compute_command(law, dev, geometry, gains, limits, meas)
+
+            rows.append(
+                measure(
+                    f"compute_command {law.value}",
+                    call,
+                    number=args.number,
+                    repeats=args.repeats,
+                    note="formula y_T" if tool is None else "exact y_T",
+                )
+            )
+    return rows
+
+
+def can_rows(args: argparse.Namespace) -> list[Row]:
+    protocol = load_protocol(DBC)
+    encode = protocol.encode_setpoint
+
+    def enc(i: int) -> object:
+        return encode(0.01 * math.sin(i), True, i & 0xF)
+
+    rows = [
+        measure(
+            "CanProtocol.encode_setpoint",
+            enc,
+            number=args.number,
+            repeats=args.repeats,
+            note="STEER_CMD + CRC",
+        )
+    ]
+    receiver = CanReceiver(protocol)
+    frames = [protocol.encode_steering_angle(0.02, True, c) for c in range(16)]
+    accept = receiver.accept
+
+    def acc(i: int) -> object:
+        # Counters in sequence, 10 ms apart: every frame is accepted.
+        return accept(frames[i & 0xF], 1.0 + 0.01 * i)
+
+    rows.append(
+        measure(
+            "CanReceiver.accept",
+            acc,
+            number=args.number,
+            repeats=args.repeats,
+            note="STEER_ANGLE_SENSOR",
+        )
+    )
+    if receiver.rejections and any(receiver.rejections.values()):
+        raise RuntimeError(f"frames were rejected: {dict(receiver.rejections)}")
+    return rows
+
+
+def gga_hdt(east: float, north: float, t: float, yaw_deg: float) -> bytes:
+    lat, lon, h = enu_to_geodetic(east, north, 1.5, DATUM)
+    return (
+        format_gga(
+            latitude_deg=lat,
+            longitude_deg=lon,
+            utc_seconds=t % 86400.0,
+            quality=4,
+            satellites=14,
+            hdop=0.7,
+            altitude_m=h,
+            correction_age_s=1.0,
+            station_id="0001",
+        )
+        + format_hdt(yaw_deg)
+    ).encode("ascii")
+
+
+def nmea_rows(args: argparse.Namespace) -> list[Row]:
+    pair = gga_hdt(12.345, 0.5, 43210.0, 90.0)
+    receiver = NmeaReceiver()
+    feed = receiver.feed
+
+    def call(i: int) -> object:
+        return feed(pair, 1.0 + 0.05 * i)
+
+    check = feed(pair, 0.0)
+    if len(check) != 2:
+        raise RuntimeError(f"a GGA + HDT pair gave {check}")
+    rows = [
+        measure(
+            "NmeaReceiver.feed",
+            call,
+            number=args.number,
+            repeats=args.repeats,
+            note=f"GGA + HDT, {len(pair)} bytes",
+        )
+    ]
+    fix = check[0]
+    assert isinstance(fix, GgaFix)
+    height = fix.height_m if fix.height_m is not None else 0.0
+
+    def geo(_: int) -> object:
+        return geodetic_to_enu(fix.latitude_deg, fix.longitude_deg, height, DATUM)
+
+    rows.append(
+        measure("geodetic_to_enu", geo, number=args.number, repeats=args.repeats, note="pymap3d")
+    )
+    return rows
+
+
+class World:
+    """A ControlCore on a 500 m east-bound straight, driven at 1 m/s with real frames."""
+
+    def __init__(self, workdir: FsPath) -> None:
+        file = workdir / "implementd.toml"
+        file.write_text(
+            f"""
+[gnss]
+port = "/dev/null"
+rate = 20.0
+receiver_latency = 0.0
+[can]
+interface = "virtual"
+channel = "unused"
+dbc = "{DBC}"
+[vehicle]
+wheelbase = 1.2
+antenna = [0.6, 0.0, 1.5]
+[control]
+rate = 100.0
+law = "backstepping"
+[implement]
+ts = -2.5
+ty = -0.5
+[supervisor]
+fix_debounce = 0.2
+max_tool_error = 1.0
+""",
+            encoding="utf-8",
+        )
+        self.config = load_config(file)
+        self.protocol = load_protocol(self.config.can.dbc)
+        xs = np.linspace(0.0, 500.0, 5001)
+        path = Path.from_enu(
+            np.column_stack([xs, np.zeros_like(xs)]), datum=DATUM, smoothing_length=0.0
+        )
+        self.core = ControlCore(self.config, self.protocol, path)
+        self.nmea = NmeaReceiver()
+        self.counters = {k: RollingCounter(0) for k in ("steer", "speed", "ecu")}
+        self.speed = 1.0
+        self.lateral = 0.5  # T on the path: y_T = y + Ty on a straight
+
+    def pose(self, now: float) -> Pose2D:
+        return Pose2D(10.0 + self.speed * now, self.lateral, 0.0)
+
+    def gnss_bytes(self, now: float) -> bytes:
+        east, north = antenna_from_rear_axle(self.pose(now), self.config.vehicle.antenna)
+        return gga_hdt(east, north, now, 90.0)
+
+    def frames(self, now: float) -> None:
+        protocol = self.protocol
+        for name, msg in (
+            ("steer", protocol.encode_steering_angle(0.0, True, self.counters["steer"])),
+            ("speed", protocol.encode_speed(self.speed, True, self.counters["speed"])),
+            (
+                "ecu",
+                protocol.encode_ecu_status(
+                    autosteer_available=True,
+                    override=False,
+                    fault=False,
+                    counter=self.counters["ecu"],
+                ),
+            ),
+        ):
+            self.counters[name] = self.counters[name].next()
+            reading = self.core.receiver.accept(msg, now)
+            if reading is not None:
+                self.core.on_can(reading)
+
+    def step(self, k: int, period: float) -> float:
+        now = k * period
+        if k % round(0.05 / period) == 0:
+            for event in self.nmea.feed(self.gnss_bytes(now), now):
+                self.core.on_gnss(event)
+        self.frames(now)
+        return now
+
+
+def core_rows(args: argparse.Namespace) -> list[Row]:
+    period = 0.01
+    with tempfile.TemporaryDirectory() as tmp:
+        world = World(FsPath(tmp))
+        k = 0
+        for k in range(100):
+            world.core.tick(world.step(k, period))
+        if world.core.mode is not Mode.READY:
+            raise RuntimeError(f"not READY: {world.core.last_output}")
+        if not world.core.request_engage(k * period).accepted:
+            raise RuntimeError("engage refused")
+        next_k = [k + 1]  # time only moves forward, across the rows below
+        now_box = [0.0]
+
+        def setup(_: int) -> None:
+            now_box[0] = world.step(next_k[0], period)
+            next_k[0] += 1
+
+        tick = world.core.tick
+
+        def call(_: int) -> object:
+            return tick(now_box[0])
+
+        # 1 cm per tick (1 m/s, 100 Hz): at most 17,000 ticks (+ paced) on the 500 m path.
+        number = min(args.number, 1000)
+        repeats = max(3, min(args.repeats, 15))
+        row_tick = measure(
+            "ControlCore.tick",
+            call,
+            number=number,
+            repeats=repeats,
+            setup=setup,
+            note="engaged, backstepping, formula y_T",
+        )
+        # The same tick paced as the daemon paces it: a 10 ms sleep before each call, so
+        # whatever else runs on the core meanwhile evicts the tick's code and data.
+        sleep = time.sleep
+
+        def paced(i: int) -> None:
+            setup(i)
+            sleep(period)
+
+        row_paced = measure(
+            "ControlCore.tick, 10 ms apart",
+            call,
+            number=max(50, args.paced // 3),
+            repeats=3,
+            setup=paced,
+            note="a 10 ms sleep before each call (100 Hz)",
+        )
+        output = world.core.last_output
+        if output is None or not output.enabled:
+            raise RuntimeError(f"the core let go during the benchmark: {output}")
+
+        # on_gnss of one epoch's decoded GGA + HDT (geodesy, jump check, epoch pairing,
+        # estimator update); a fresh epoch 50 ms later per call.
+        epochs: list[list[object]] = []
+        t0 = next_k[0] * period + 1.0
+        for j in range(args.number * (args.repeats + 3)):
+            now = t0 + 0.05 * j
+            events = NmeaReceiver().feed(world.gnss_bytes(now), now)
+            if len(events) != 2:
+                raise RuntimeError(f"an epoch gave {events}")
+            epochs.append(list(events))
+        on_gnss = world.core.on_gnss
+        before = world.core.counters["epochs"]
+
+        def gnss(i: int) -> object:
+            for event in epochs[i]:
+                on_gnss(event)  # type: ignore[arg-type]
+            return None
+
+        row_gnss = measure(
+            "ControlCore.on_gnss",
+            gnss,
+            number=args.number,
+            repeats=args.repeats,
+            note="GGA + HDT events: geodesy + estimator",
+        )
+        if world.core.counters["epochs"] - before < args.number * args.repeats:
+            raise RuntimeError(f"epochs were not paired: {world.core.counters}")
+        if world.core.counters["position_jumps"]:
+            raise RuntimeError(f"position jumps: {world.core.counters}")
+    return [row_tick, row_paced, row_gnss]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--number", type=int, default=2000, help="calls per batch")
+    parser.add_argument("--repeats", type=int, default=21, help="batches per row")
+    parser.add_argument(
+        "--paced", type=int, default=300, help="paced ControlCore.tick calls (10 ms apart)"
+    )
+    args = parser.parse_args()
+    print("bench_core:", machine_context())
+    print(f"numpy {np.__version__}; timer perf_counter_ns; {args.repeats} x {args.number} calls")
+    rows: list[Row] = []
+    for part in (projection_rows, law_rows, can_rows, nmea_rows, core_rows):
+        rows += part(args)
+    width = max(len(r.name) for r in rows)
+    print(f"{'call':<{width}} {'median':>8} {'min':>8} {'p99':>8}  note")
+    print(f"{'':<{width}} {'us':>8} {'us':>8} {'us':>8}")
+    for r in rows:
+        print(f"{r.name:<{width}} {r.median:>8.2f} {r.minimum:>8.2f} {r.p99:>8.2f}  {r.note}")
+    print("end:", machine_context())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,764 @@
+#!/usr/bin/env python3
+"""End-to-end latency, loop timing, CPU and memory of the running daemon.
+
+The physical floor is the serial wire time of a GGA + HDT pair (about 8 ms at 115200 baud) and
+of a CAN frame (about 0.25 ms at 500 kbit/s); this measures what the daemon adds to it.
+
+Set-up (one run per control rate and event-loop selector):
+
+- **this process** runs the real :class:`implementd.daemon.Daemon` (its asyncio loop, GNSS
+  reader, CAN Notifier, control loop, control socket, JSON logging to a file) from an ordinary
+  configuration, on a 300 m straight path, engaged, backstepping law, the paper's implement;
+- its CAN is python-can's ``virtual`` bus (in-process only: this machine has no SocketCAN),
+  fed by a minimal vehicle-frame generator in its **own thread** (STEER_ANGLE_SENSOR 100 Hz,
+  VEHICLE_SPEED 50 Hz, ECU_STATUS 20 Hz, absolute deadlines, it also drains the daemon's
+  frames); its CPU time is measured per thread and subtracted;
+- a **writer process** (this script, ``--role writer``) owns the pseudo-terminal's master
+  side and writes GGA then HDT (``implementd.nmea.format_gga``/``format_hdt``, one ``os.write``
+  each) at 20 Hz for a vehicle driving the path at 1 m/s; right after the ``os.write`` of a
+  sentence's last byte it stamps ``time.monotonic()`` (CLOCK_MONOTONIC is system-wide); the
+  stamps go back over its stdout pipe at the end, never inside the sentences;
+- a **load process** keeps one core busy: ``implementd sim config/scenarios/paper-field.toml``
+  (the offline simulator, CPU-bound, about 4 s a run) in a shell loop, pinned to the last CPU
+  with ``sched_setaffinity`` (``--load none`` to run without it).
+
+Measured, over ``--duration`` s after ``--warmup`` s (READY and engaged by then):
+
+- decode latency per sentence: writer's stamp -> ``received_at`` (the daemon's ``os.read``)
+  -> ``ControlCore.on_gnss`` entered -> returned (the fix is in the estimator, available to the
+  next tick); the daemon side wraps ``GnssSerialSource``'s ``on_event`` callback
+  (``daemon.gnss._on_event``) from outside; sentences are matched by the GGA's UTC time field
+  and, for HDT, by order;
+- tick lateness (tick start - deadline) and tick work (deadline -> STEER_CMD handed to the
+  bus, and CTRL_STATUS when due), exactly what ``daemon.stats`` records, read in
+  ``daemon.on_tick`` for every tick (``LoopStats`` keeps only the last 4096);
+- CPU: the process's user+system time minus the generator thread's, per cent of one core over
+  the window; also the main (event loop) thread and python-can's Notifier thread alone;
+- peak RSS: ``getrusage(RUSAGE_SELF).ru_maxrss`` (whole process, generator included).
+
+``--selector`` picks the event loop's selector: ``epoll`` (asyncio's default on Linux, whose
+timeout has 1 ms resolution, rounded up) or ``select`` (``selectors.SelectSelector``:
+microsecond timeouts). Prints one table per run and the machine context (load average at start
+and end of each run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import gc
+import json
+import math
+import os
+import platform
+import resource
+import selectors
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import tty
+from dataclasses import dataclass, field
+from pathlib import Path as FsPath
+from typing import Any
+
+import numpy as np
+
+ROOT = FsPath(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+DATUM_LLH = (45.7597, 3.1106, 400.0)
+SPEED = 1.0  # m/s along the path (east)
+START_X = 10.0  # m, O's abscissa at the writer's t = 0
+LATERAL = 0.5  # m, O left of the path: the implement (Ty = -0.5 m) is on it
+ANTENNA = (0.6, 0.0, 1.5)
+FIFO_PRIORITY = 20  # as the commented CPUSchedulingPriority= in systemd/implementd.service
+
+
+def load_average() -> str:
+    a, b, c = os.getloadavg()
+    return f"{a:.2f} {b:.2f} {c:.2f}"
+
+
+def machine_context() -> str:
+    return (
+        f"python {platform.python_version()}, {os.cpu_count()} cores "
+        f"({platform.machine()}), load average {load_average()}"
+    )
+
+
+def percentiles(values: list[float] | np.ndarray, scale: float = 1e3) -> dict[str, float]:
+    a = np.asarray(values, dtype=float) * scale
+    if a.size == 0:
+        return {"n": 0, "p50": math.nan, "p99": math.nan, "p999": math.nan, "max": math.nan}
+    return {
+        "n": int(a.size),
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "p999": float(np.percentile(a, 99.9)),
+        "max": float(a.max()),
+    }
+
+
+# -- writer process ------------------------------------------------------------------------------
+
+
+def writer_main(args: argparse.Namespace) -> int:
+    """Write GGA + HDT to the pty master ``args.fd`` at ``args.gnss_rate`` Hz; stamps on stdout."""
+    from implementd.geodesy import Datum, enu_to_geodetic
+    from implementd.nmea import format_gga, format_hdt
+
+    # The receiver is another device: never real-time, whatever the daemon's process is.
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    datum = Datum(*DATUM_LLH)
+    fd = args.fd
+    period = 1.0 / args.gnss_rate
+    t0 = args.t0
+    end = t0 + args.duration
+    utc0 = math.fmod(time.time(), 86400.0)
+    # (kind, utc or index, monotonic just before and just after the write)
+    stamps: list[tuple[str, float, float, float]] = []
+    k = 0
+    while True:
+        deadline = t0 + k * period
+        if deadline >= end:
+            break
+        delay = deadline - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        t = deadline - t0
+        east = START_X + SPEED * t + ANTENNA[0]
+        north = LATERAL
+        lat, lon, h = enu_to_geodetic(east, north, ANTENNA[2], datum)
+        utc = round(math.fmod(utc0 + t, 86400.0), 2)
+        gga = format_gga(
+            latitude_deg=lat,
+            longitude_deg=lon,
+            utc_seconds=utc,
+            quality=4,
+            satellites=14,
+            hdop=0.7,
+            altitude_m=h,
+            geoid_separation_m=0.0,
+            correction_age_s=1.0,
+            station_id="0001",
+        ).encode("ascii")
+        hdt = format_hdt(90.0).encode("ascii")
+        before = time.monotonic()
+        os.write(fd, gga)
+        stamps.append(("GGA", utc, before, time.monotonic()))
+        before = time.monotonic()
+        os.write(fd, hdt)
+        stamps.append(("HDT", float(k), before, time.monotonic()))
+        k += 1
+    json.dump(stamps, sys.stdout)
+    sys.stdout.flush()
+    return 0
+
+
+# -- CAN vehicle-frame generator (a thread of the daemon's process) -------------------------------
+
+
+class FrameGenerator(threading.Thread):
+    """Encoder 100 Hz, speed 50 Hz, ECU status 20 Hz on a virtual bus; absolute deadlines."""
+
+    def __init__(self, channel: str, dbc: FsPath) -> None:
+        super().__init__(name="bench-frame-generator", daemon=True)
+        import can
+
+        from implementd.canproto import RollingCounter, load_protocol
+
+        self.protocol = load_protocol(dbc)
+        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self.counters = {k: RollingCounter(0) for k in ("steer", "speed", "ecu")}
+        self.stop_event = threading.Event()
+        self.sent = 0
+        self.drained = 0
+        self.late_max = 0.0
+
+    def run(self) -> None:
+        period = 0.01
+        start = time.monotonic()
+        k = 0
+        p = self.protocol
+        while not self.stop_event.is_set():
+            msgs = [p.encode_steering_angle(0.0, True, self.counters["steer"])]
+            self.counters["steer"] = self.counters["steer"].next()
+            if k % 2 == 0:
+                msgs.append(p.encode_speed(SPEED, True, self.counters["speed"]))
+                self.counters["speed"] = self.counters["speed"].next()
+            if k % 5 == 0:
+                msgs.append(
+                    p.encode_ecu_status(
+                        autosteer_available=True,
+                        override=False,
+                        fault=False,
+                        counter=self.counters["ecu"],
+                    )
+                )
+                self.counters["ecu"] = self.counters["ecu"].next()
+            for msg in msgs:
+                self.bus.send(msg, timeout=0.0)
+                self.sent += 1
+            while self.bus.recv(0.0) is not None:  # the daemon's STEER_CMD / CTRL_STATUS
+                self.drained += 1
+            k += 1
+            deadline = start + k * period
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                self.late_max = max(self.late_max, -delay)
+
+    def close(self) -> None:
+        self.stop_event.set()
+        self.join(2.0)
+        self.bus.shutdown()
+
+
+def thread_cpu(thread: threading.Thread | None) -> float:
+    if thread is None or thread.ident is None or not thread.is_alive():
+        return math.nan
+    try:
+        return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+    except OSError:
+        return math.nan
+
+
+def process_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+# -- one run ------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunResult:
+    rate: float
+    selector: str
+    load: str
+    load_start: str
+    load_end: str
+    lateness: list[float] = field(default_factory=list)
+    work: list[float] = field(default_factory=list)
+    modes: dict[str, int] = field(default_factory=dict)
+    overruns: int = 0
+    decode: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    unmatched: dict[str, int] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)
+    rss_peak_mb: float = math.nan
+    rss_start_mb: float = math.nan
+    faults: set[str] = field(default_factory=set)
+    generator_late_max: float = 0.0
+    nmea_rejected: dict[str, int] = field(default_factory=dict)
+    window: float = 0.0
+    sched: str = "other"
+    core_tick: list[float] = field(default_factory=list)  # ControlCore.tick alone, s
+    can_send: list[float] = field(default_factory=list)  # CanLink.send of STEER_CMD alone, s
+    gc_pauses: list[tuple[int, float]] = field(default_factory=list)  # (generation, s)
+    writer_preempted: dict[str, int] = field(default_factory=dict)  # read before 2nd stamp
+
+
+def write_config(workdir: FsPath, rate: float, gnss_rate: float, channel: str) -> FsPath:
+    from implementd.geodesy import Datum
+    from implementd.path import Path
+    from implementd.sim.demo import write_path_csv
+
+    xs = np.arange(0.0, 300.0 + 1e-9, 0.1)
+    datum = Datum(*DATUM_LLH)
+    path = Path.from_enu(np.column_stack([xs, np.zeros_like(xs)]), smoothing_length=0.0)
+    path_file = workdir / "path.csv"
+    write_path_csv(path, path_file, datum)
+    sock_dir = FsPath(tempfile.mkdtemp(prefix="impd-bench-"))
+    file = workdir / "implementd.toml"
+    file.write_text(
+        f"""# bench_latency: the robot's defaults except the rates, the ports and the path
+[gnss]
+port = "{workdir / "gnss-tty"}"
+rate = {gnss_rate}
+receiver_latency = 0.0
+[can]
+interface = "virtual"
+channel = "{channel}"
+dbc = "{ROOT / "dbc" / "implementd.dbc"}"
+[vehicle]
+antenna = [{ANTENNA[0]}, {ANTENNA[1]}, {ANTENNA[2]}]
+[control]
+rate = {rate}
+law = "backstepping"
+socket = "{sock_dir / "control.sock"}"
+[implement]
+ts = -2.5
+ty = -0.5
+name = "rear-weeder"
+[path]
+file = "{path_file}"
+spacing = 0.1
+smoothing_length = 0.0
+""",
+        encoding="utf-8",
+    )
+    return file
+
+
+def start_load(kind: str) -> subprocess.Popen[bytes] | None:
+    if kind == "none":
+        return None
+    implementd = FsPath(sys.executable).with_name("implementd")
+    scenario = ROOT / "config" / "scenarios" / "paper-field.toml"
+    proc = subprocess.Popen(
+        ["sh", "-c", f'while :; do "{implementd}" sim "{scenario}" >/dev/null; done'],
+        start_new_session=True,
+        stdin=subprocess.DEVNULL,
+    )
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) > 1:
+        # Children of the shell inherit its affinity: the load stays on the last core.
+        os.sched_setaffinity(proc.pid, {cpus[-1]})
+    return proc
+
+
+def stop_load(proc: subprocess.Popen[bytes] | None) -> None:
+    if proc is None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGTERM)  # its own session: only what it started
+    proc.wait(5.0)
+
+
+def configure_logging(file: FsPath) -> Any:
+    """The daemon's JSON logging at info (as under systemd), to a file instead of journald."""
+    import logging
+
+    import structlog
+
+    handle = open(file, "w", encoding="utf-8")  # noqa: SIM115 - closed by the caller
+    structlog.configure(
+        processors=[
+            structlog.contextvars.merge_contextvars,
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            structlog.processors.StackInfoRenderer(),
+            structlog.processors.format_exc_info,
+            structlog.processors.JSONRenderer(),
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(logging.INFO),
+        logger_factory=structlog.PrintLoggerFactory(file=handle),
+        cache_logger_on_first_use=False,
+    )
+    return handle
+
+
+async def run_daemon(
+    args: argparse.Namespace, rate: float, selector: str, sched: str, workdir: FsPath
+) -> RunResult:
+    from implementd.canproto import MessageKind
+    from implementd.config import load_config
+    from implementd.daemon import Daemon
+    from implementd.nmea import GgaFix, HeadingReading
+    from implementd.supervisor import Mode
+
+    channel = f"bench-{os.getpid()}-{rate:g}-{selector}"
+    config = load_config(write_config(workdir, rate, args.gnss_rate, channel))
+    result = RunResult(rate, selector, args.load, load_average(), "", sched=sched)
+
+    # The pty: this process keeps the slave open (as a receiver's driver would exist whether or
+    # not the daemon reads it); the writer process gets the master.
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    link = FsPath(config.gnss.port)
+    with contextlib.suppress(FileNotFoundError):
+        link.unlink()
+    os.symlink(os.ttyname(slave), link)
+
+    daemon = Daemon(config)
+    arrivals: dict[str, list[tuple[float, float, float, float | None]]] = {"GGA": [], "HDT": []}
+    inner = daemon.gnss._on_event  # the bound ControlCore.on_gnss
+
+    def on_event(event: Any) -> None:
+        entered = time.monotonic()
+        inner(event)
+        done = time.monotonic()
+        if isinstance(event, GgaFix):
+            arrivals["GGA"].append((event.received_at, entered, done, event.utc_seconds))
+        elif isinstance(event, HeadingReading):
+            arrivals["HDT"].append((event.received_at, entered, done, None))
+
+    daemon.gnss._on_event = on_event
+
+    # The two pieces of a tick's work, timed from outside by shadowing the bound methods on
+    # the instances (the control loop looks them up on each call).
+    perf = time.perf_counter
+    core_tick = daemon.core.tick
+    can_send = daemon.can.send
+    setpoint_id = daemon.core.protocol.frame_id(MessageKind.STEER_CMD)
+
+    def timed_tick(now: float) -> Any:
+        began = perf()
+        output = core_tick(now)
+        if recording:
+            result.core_tick.append(perf() - began)
+        return output
+
+    def timed_send(msg: Any) -> bool:
+        began = perf()
+        ok = can_send(msg)
+        if recording and msg.arbitration_id == setpoint_id:
+            result.can_send.append(perf() - began)
+        return ok
+
+    daemon.core.tick = timed_tick  # type: ignore[method-assign]
+    daemon.can.send = timed_send  # type: ignore[method-assign]
+
+    gc_started: list[float] = []
+
+    def on_gc(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            gc_started[:] = [perf()]
+        elif gc_started and recording:
+            result.gc_pauses.append((info["generation"], perf() - gc_started[0]))
+
+    gc.callbacks.append(on_gc)
+
+    recording = False
+    window: dict[str, float] = {}
+    main_thread = threading.main_thread()
+
+    def on_tick(output: Any) -> None:
+        if not recording:
+            return
+        stats = daemon.stats
+        result.lateness.append(stats.lateness[-1])
+        result.work.append(stats.work[-1])
+        mode = output.decision.mode.value
+        result.modes[mode] = result.modes.get(mode, 0) + 1
+        result.faults.update(f.value for f in output.decision.faults)
+
+    daemon.on_tick(on_tick)
+
+    loop = asyncio.get_running_loop()
+    t_daemon = asyncio.create_task(daemon.run())
+    for _ in range(200):
+        await asyncio.sleep(0.01)
+        if daemon.gnss.connected and daemon.can.is_open:
+            break
+    else:
+        raise RuntimeError("the daemon did not open its GNSS port and CAN bus")
+    generator = FrameGenerator(channel, config.can.dbc)
+    generator.start()
+    t0 = time.monotonic() + 0.2
+    total = args.warmup + args.duration + 1.0
+    writer = subprocess.Popen(
+        [
+            sys.executable,
+            str(FsPath(__file__).resolve()),
+            "--role",
+            "writer",
+            "--fd",
+            str(master),
+            "--t0",
+            repr(t0),
+            "--duration",
+            repr(total),
+            "--gnss-rate",
+            repr(args.gnss_rate),
+        ],
+        pass_fds=(master,),
+        stdout=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+    )
+    os.close(master)
+    try:
+        engaged = False
+        deadline = loop.time() + args.warmup + 10.0
+        while loop.time() < deadline:
+            await asyncio.sleep(0.05)
+            if daemon.core.mode is Mode.READY and not engaged:
+                engaged = bool(daemon.engage()["accepted"])
+            if engaged and time.monotonic() >= t0 + args.warmup:
+                break
+        if not engaged:
+            raise RuntimeError(f"the daemon never engaged: {daemon.core.last_output}")
+        result.rss_start_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        notifier_thread = next(
+            (t for t in threading.enumerate() if t.name.startswith("_Notifier")), None
+        )
+        overruns0 = daemon.stats.overruns
+        window["wall0"] = time.monotonic()
+        window["proc0"] = process_cpu()
+        window["gen0"] = thread_cpu(generator)
+        window["main0"] = thread_cpu(main_thread)
+        window["notifier0"] = thread_cpu(notifier_thread)
+        recording = True
+        await asyncio.sleep(args.duration)
+        recording = False
+        window["wall1"] = time.monotonic()
+        window["proc1"] = process_cpu()
+        window["gen1"] = thread_cpu(generator)
+        window["main1"] = thread_cpu(main_thread)
+        window["notifier1"] = thread_cpu(notifier_thread)
+        result.overruns = daemon.stats.overruns - overruns0
+        result.rss_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        result.nmea_rejected = {
+            k: v for k, v in daemon.nmea.stats.items() if k.startswith("rejected.") and v
+        }
+    finally:
+        daemon.stop()
+        with contextlib.suppress(Exception):
+            await t_daemon
+        generator.close()
+        out, _ = await loop.run_in_executor(None, writer.communicate)
+        gc.callbacks.remove(on_gc)
+        os.close(slave)
+        with contextlib.suppress(FileNotFoundError):
+            link.unlink()
+    result.generator_late_max = generator.late_max
+    result.load_end = load_average()
+    wall = window["wall1"] - window["wall0"]
+    result.window = wall
+    gen = window["gen1"] - window["gen0"]
+    proc = window["proc1"] - window["proc0"]
+    result.cpu = {
+        "process": 100.0 * proc / wall,
+        "generator": 100.0 * gen / wall,
+        "daemon": 100.0 * (proc - gen) / wall,
+        "main": 100.0 * (window["main1"] - window["main0"]) / wall,
+        "notifier": 100.0 * (window["notifier1"] - window["notifier0"]) / wall,
+    }
+
+    # Match the writer's stamps with the daemon's arrivals.
+    stamps = json.loads(out)
+    w0, w1 = window["wall0"], window["wall1"]
+    # A sentence's last byte is written during its os.write: between the two stamps. The
+    # writer can be preempted by the daemon waking on its data before it takes the second
+    # stamp (always so when the daemon is real-time), so latencies are counted from the first
+    # stamp: an upper bound that includes the write system call itself.
+    gga_written = {utc: (t, after) for kind, utc, t, after in stamps if kind == "GGA"}
+    hdt_written = [(t, after) for kind, _, t, after in stamps if kind == "HDT"]
+    decode: dict[str, dict[str, list[float]]] = {
+        kind: {"read": [], "entered": [], "available": []} for kind in ("GGA", "HDT")
+    }
+    matched: dict[str, list[tuple[tuple[float, float, float], tuple[float, float]]]] = {
+        "GGA": [],
+        "HDT": [],
+    }
+    unmatched = {"GGA": 0, "HDT": 0}
+    for received, entered, done, utc in arrivals["GGA"]:
+        written = gga_written.get(round(utc, 2)) if utc is not None else None
+        if written is None:
+            unmatched["GGA"] += 1
+        else:
+            matched["GGA"].append(((received, entered, done), written))
+    # HDT carry no time: matched by order (the daemon had the port open before the first).
+    for (received, entered, done, _), written in zip(arrivals["HDT"], hdt_written, strict=False):
+        matched["HDT"].append(((received, entered, done), written))
+    preempted = {"GGA": 0, "HDT": 0}
+    for kind, pairs in matched.items():
+        for (received, entered, done), (before, after) in pairs:
+            if not w0 <= before <= w1:
+                continue
+            decode[kind]["read"].append(received - before)
+            decode[kind]["entered"].append(entered - before)
+            decode[kind]["available"].append(done - before)
+            if received < after:
+                preempted[kind] += 1
+    in_window = {
+        "GGA": sum(1 for t, _ in gga_written.values() if w0 <= t <= w1),
+        "HDT": sum(1 for t, _ in hdt_written if w0 <= t <= w1),
+    }
+    for kind in ("GGA", "HDT"):
+        unmatched[kind] += in_window[kind] - len(decode[kind]["read"])
+    result.writer_preempted = preempted
+    result.decode = decode
+    result.unmatched = unmatched
+    return result
+
+
+def set_scheduling(sched: str) -> None:
+    """This thread's policy; threads started afterwards (Notifier, generator) inherit it."""
+    if sched == "fifo":
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
+    else:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def run_once(args: argparse.Namespace, rate: float, selector: str, sched: str) -> RunResult:
+    set_scheduling(sched)
+    with tempfile.TemporaryDirectory(prefix="bench-latency-") as tmp:
+        workdir = FsPath(tmp)
+        handle = configure_logging(workdir / "daemon.log")
+        try:
+            if selector == "select":
+                factory = lambda: asyncio.SelectorEventLoop(selectors.SelectSelector())  # noqa: E731
+            else:
+                factory = asyncio.new_event_loop
+            with asyncio.Runner(loop_factory=factory) as runner:
+                return runner.run(run_daemon(args, rate, selector, sched, workdir))
+        finally:
+            handle.close()
+            set_scheduling("other")
+
+
+# -- report -------------------------------------------------------------------------------------
+
+
+def verdict(ok: bool) -> str:
+    return "ok" if ok else "MISSED"
+
+
+def print_result(r: RunResult, args: argparse.Namespace) -> None:
+    ticks = len(r.lateness)
+    engaged = r.modes.get("engaged", 0)
+    print()
+    print(
+        f"== control {r.rate:g} Hz, GNSS {args.gnss_rate:g} Hz, selector {r.selector}, "
+        f"scheduling {r.sched}, load {r.load}: {r.window:.1f} s, {ticks} ticks "
+        f"({engaged} engaged), {r.overruns} overruns; load average {r.load_start} -> {r.load_end}"
+    )
+    print(f"   {'measure (ms)':<44} {'n':>6} {'p50':>7} {'p99':>7} {'p99.9':>7} {'max':>7}  target")
+    late = percentiles(r.lateness)
+    work = percentiles(r.work)
+    compute = percentiles(np.asarray(r.work) - np.asarray(r.lateness))
+    rows: list[tuple[str, dict[str, float], str]] = [
+        (
+            "tick lateness: start - deadline",
+            late,
+            f"p99 < 1, max < 5: {verdict(late['p99'] < 1.0 and late['max'] < 5.0)}",
+        ),
+        ("tick work: deadline -> frame to the bus", work, f"p99 < 1: {verdict(work['p99'] < 1.0)}"),
+        ("  tick start -> frame(s) handed over", compute, ""),
+        ("  ControlCore.tick alone", percentiles(r.core_tick), ""),
+        ("  CanLink.send(STEER_CMD) alone (virtual bus)", percentiles(r.can_send), ""),
+    ]
+    for kind in ("GGA", "HDT"):
+        d = r.decode.get(kind, {})
+        avail = percentiles(d.get("available", []))
+        rows += [
+            (f"{kind} decode: write -> os.read returned", percentiles(d.get("read", [])), ""),
+            (f"{kind} decode: -> on_gnss entered", percentiles(d.get("entered", [])), ""),
+            (
+                f"{kind} decode: -> in the estimator (available)",
+                avail,
+                f"p99 < 1: {verdict(avail['p99'] < 1.0)}",
+            ),
+        ]
+    for name, p, target in rows:
+        print(
+            f"   {name:<44} {p['n']:>6} {p['p50']:>7.3f} {p['p99']:>7.3f} {p['p999']:>7.3f}"
+            f" {p['max']:>7.3f}  {target}"
+        )
+    cpu = r.cpu
+    print(
+        f"   CPU (% of one core): daemon {cpu['daemon']:.2f} "
+        f"(process {cpu['process']:.2f} - generator thread {cpu['generator']:.2f}; "
+        f"event-loop thread {cpu['main']:.2f}, CAN Notifier thread {cpu['notifier']:.2f})"
+        f"  target < 10: {verdict(cpu['daemon'] < 10.0)}"
+    )
+    print(
+        f"   peak RSS {r.rss_peak_mb:.1f} MB (when engaged {r.rss_start_mb:.1f} MB)"
+        f"  target < 150: {verdict(r.rss_peak_mb < 150.0)}"
+    )
+    if r.gc_pauses:
+        by_gen: dict[int, list[float]] = {}
+        for gen, pause in r.gc_pauses:
+            by_gen.setdefault(gen, []).append(pause)
+        print(
+            "   GC pauses: "
+            + ", ".join(
+                f"gen {g}: {len(v)} x, max {1e3 * max(v):.3f} ms" for g, v in sorted(by_gen.items())
+            )
+        )
+    notes = []
+    if any(r.unmatched.values()):
+        notes.append(f"unmatched sentences {r.unmatched}")
+    if any(r.writer_preempted.values()):
+        notes.append(f"read before the writer's second stamp {r.writer_preempted}")
+    if r.nmea_rejected:
+        notes.append(f"NMEA rejected {r.nmea_rejected}")
+    if r.faults:
+        notes.append(f"faults seen {sorted(r.faults)}")
+    if r.generator_late_max > 0.005:
+        notes.append(f"generator up to {1e3 * r.generator_late_max:.1f} ms late")
+    if notes:
+        print("   notes: " + "; ".join(notes))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--role", choices=("bench", "writer"), default="bench")
+    parser.add_argument("--rates", type=float, nargs="+", default=[50.0, 100.0])
+    parser.add_argument(
+        "--selector", choices=("epoll", "select", "both"), default="both", help="event loop"
+    )
+    parser.add_argument(
+        "--sched",
+        choices=("other", "fifo", "both"),
+        default="other",
+        help=f"the daemon's scheduling policy (fifo: SCHED_FIFO priority {FIFO_PRIORITY})",
+    )
+    parser.add_argument("--duration", type=float, default=60.0, help="s measured per run")
+    parser.add_argument("--warmup", type=float, default=4.0, help="s before measuring")
+    parser.add_argument("--gnss-rate", type=float, default=20.0)
+    parser.add_argument("--load", choices=("sim", "none"), default="sim")
+    parser.add_argument("--json", type=FsPath, help="also write the raw results here")
+    # writer role
+    parser.add_argument("--fd", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--t0", type=float, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.role == "writer":
+        return writer_main(args)
+
+    print("bench_latency:", machine_context())
+    print(
+        f"daemon in this process (pid {os.getpid()}), GNSS writer in a child process, "
+        f"load: {'implementd sim paper-field in a loop, pinned to the last CPU' if args.load == 'sim' else 'none'}"  # noqa: E501
+    )
+    selectors_ = ["epoll", "select"] if args.selector == "both" else [args.selector]
+    scheds = ["other", "fifo"] if args.sched == "both" else [args.sched]
+    results = []
+    load = start_load(args.load)
+    try:
+        time.sleep(1.0 if load is not None else 0.0)
+        for sched in scheds:
+            for rate in args.rates:
+                for selector in selectors_:
+                    r = run_once(args, rate, selector, sched)
+                    print_result(r, args)
+                    results.append(r)
+    finally:
+        stop_load(load)
+    print()
+    print("end:", machine_context())
+    if args.json is not None:
+        raw = [
+            {
+                "rate": r.rate,
+                "selector": r.selector,
+                "sched": r.sched,
+                "load": r.load,
+                "load_average": [r.load_start, r.load_end],
+                "lateness_ms": percentiles(r.lateness),
+                "work_ms": percentiles(r.work),
+                "core_tick_ms": percentiles(r.core_tick),
+                "can_send_ms": percentiles(r.can_send),
+                "gc_pauses": r.gc_pauses,
+                "decode_ms": {
+                    k: {s: percentiles(v) for s, v in d.items()} for k, d in r.decode.items()
+                },
+                "cpu_percent": r.cpu,
+                "rss_peak_mb": r.rss_peak_mb,
+                "overruns": r.overruns,
+                "modes": r.modes,
+            }
+            for r in results
+        ]
+        args.json.write_text(json.dumps(raw, indent=2), encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
