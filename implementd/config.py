@@ -173,7 +173,8 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
     vehicle = VehicleConfig(
         wheelbase=vt.number("wheelbase", 1.2, low=0.2, high=20.0, unit="m"),
         max_steering_angle=math.radians(
-            vt.number("max_steering_deg", 30.0, low=1.0, high=60.0, unit="deg")
+            # the DBC's STEER_ANGLE_REQ range is +-40 deg: a larger limit could not be sent
+            vt.number("max_steering_deg", 30.0, low=1.0, high=40.0, unit="deg")
         ),
         max_steering_rate=math.radians(
             vt.number("max_steering_rate_deg_s", 60.0, low=1.0, high=1000.0, unit="deg/s")
