@@ -1,0 +1,326 @@
+"""Failure behaviour that needs real I/O: the daemon against the live simulator, in real time.
+
+The daemon and :class:`~implementd.sim.live.LiveVehicle` share one event loop (``LiveSession``):
+NMEA over a real pseudo-terminal, CAN over python-can's virtual bus. Each test engages, breaks
+one thing for real (the serial link, the bus, the encoder, the ECU), and checks what the daemon
+commanded tick by tick (its ``on_tick`` record, i.e. the frames it handed to the bus), the time
+to the first disabled set-point against its bound, and that it never re-engages by itself.
+Bounds get ``JITTER`` on top of threshold + 2 control periods: both ends share a busy 2-core
+machine and one loop, which the core tests (test_reliability_core) do not have to allow for.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import os
+import threading
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from pathlib import Path as FilePath
+
+import can
+import pytest
+
+from implementd.canproto import MessageKind, RejectReason
+from implementd.daemon import Daemon
+from implementd.runtime import TickOutput
+from implementd.sim.demo import LiveSession
+from implementd.sim.scenario import load_scenario
+from implementd.supervisor import Fault, Mode
+
+pytestmark = pytest.mark.integration
+
+REPO = FilePath(__file__).resolve().parents[1]
+SCENARIO = REPO / "config" / "scenarios" / "live-short.toml"
+RELAXED = "ecu_max_age = 0.5"
+JITTER = 0.03
+
+
+@dataclass(frozen=True, slots=True)
+class Row:
+    t: float
+    enabled: bool
+    mode: Mode
+    faults: frozenset[Fault]
+    angle: float
+    measured: float | None
+
+
+class Recorder:
+    def __init__(self, daemon: Daemon) -> None:
+        self.rows: list[Row] = []
+        self.clock = daemon.clock
+        daemon.on_tick(self.record)
+
+    def record(self, out: TickOutput) -> None:
+        self.rows.append(
+            Row(
+                self.clock(),
+                out.enabled,
+                out.decision.mode,
+                out.decision.faults,
+                out.angle,
+                out.measured_angle,
+            )
+        )
+
+    def since(self, t: float) -> list[Row]:
+        return [row for row in self.rows if row.t >= t]
+
+
+Body = Callable[[LiveSession, Recorder], Awaitable[None]]
+
+
+def run_live(tmp_path: FilePath, body: Body, *, speed: float = 1.0, extra: str = RELAXED) -> None:
+    scenario = load_scenario(SCENARIO)
+
+    async def main() -> None:
+        session = LiveSession.create(
+            scenario, scenario.runs[0], tmp_path, speed=speed, config_extra=extra
+        )
+        recorder = Recorder(session.daemon)
+        vehicle = asyncio.create_task(session.vehicle.run(duration=60.0))
+        await session.vehicle.wait_ready()
+        daemon = asyncio.create_task(session.daemon.run())
+        try:
+            assert await session.wait_for_mode(Mode.READY, 10.0), session.daemon.core.last_output
+            assert session.daemon.engage()["accepted"]
+            await asyncio.sleep(0.5)
+            await body(session, recorder)
+        finally:
+            session.vehicle.stop()
+            await vehicle
+            session.daemon.stop()
+            await daemon
+
+    asyncio.run(main())
+
+
+def first_disabled(rows: list[Row]) -> Row:
+    row = next((r for r in rows if not r.enabled), None)
+    assert row is not None, "never disabled"
+    return row
+
+
+def assert_never_reengaged(rows: list[Row], after: float) -> None:
+    assert not any(r.enabled for r in rows if r.t > after)
+    assert not any(r.mode is Mode.ENGAGED for r in rows if r.t > after)
+
+
+async def wait_until(condition: Callable[[], bool], timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        await asyncio.sleep(0.01)
+    return condition()
+
+
+def test_serial_link_removed_and_recreated(tmp_path: FilePath) -> None:
+    """udev removes the receiver's link (unplug) and creates it again (replug)."""
+
+    async def body(session: LiveSession, recorder: Recorder) -> None:
+        link = session.vehicle.settings.serial_link
+        device = session.vehicle.device
+        assert device is not None
+        gnss = session.daemon.gnss
+        settings = gnss.settings
+        removed = session.daemon.clock()
+        link.unlink()
+        assert await wait_until(lambda: not gnss.connected, settings.path_check_interval + 0.5)
+        lost = session.daemon.clock()
+        assert await wait_until(lambda: session.daemon.core.mode is Mode.FAULT, 1.0)
+        last_fix = session.daemon.core._gnss_at
+        assert last_fix is not None
+        row = first_disabled(recorder.since(removed))
+        period = 1.0 / session.config.control.rate
+        bound = last_fix + session.config.supervisor.gnss_max_age + 2 * period + JITTER
+        assert row.t <= bound
+        assert row.t <= removed + settings.path_check_interval + 0.3 + 2 * period + JITTER
+        assert Fault.GNSS_STALE in row.faults
+        assert row.angle == row.measured
+        # replug: the same device under the same name
+        await asyncio.sleep(0.3)
+        os.symlink(device, link)
+        assert await wait_until(lambda: gnss.connected, settings.reconnect_max + 1.0)
+        assert await wait_until(lambda: session.daemon.core.mode is Mode.READY, 5.0)
+        assert gnss.stats["reconnects"] >= 1
+        assert lost > removed
+        assert_never_reengaged(recorder.rows, row.t)
+        assert session.daemon.core.mode is Mode.READY
+
+    run_live(tmp_path, body)
+
+
+def test_flood_of_10k_unknown_frames_per_second_does_not_starve_the_loop(
+    tmp_path: FilePath,
+) -> None:
+    """10,000 frames/s of unknown IDs reach the daemon's bus for 3 s while engaged.
+
+    The frames are put straight into the receive queue of the daemon's virtual bus, as a bus
+    adapter's driver would deliver them: a python-can sender in this process would spend more
+    CPU (a deep copy per receiver per frame) than the daemon does handling them, and test the
+    harness instead of the daemon. They take the daemon's real path from there: the Notifier
+    thread, the event loop, the receiver's checks.
+    """
+    duration = 3.0
+
+    async def body(session: LiveSession, recorder: Recorder) -> None:
+        stop = threading.Event()
+        sent = [0]
+        bus = session.daemon.can._bus
+        assert bus is not None
+        rx_queue = bus.queue  # type: ignore[attr-defined]
+
+        def flood() -> None:
+            frames = [
+                can.Message(arbitration_id=0x500 + i, data=bytes(8), is_extended_id=False)
+                for i in range(100)
+            ]
+            start = time.monotonic()
+            k = 0
+            while not stop.is_set() and time.monotonic() - start < duration:
+                for msg in frames:
+                    rx_queue.put(msg)
+                sent[0] += len(frames)
+                k += 1
+                delay = start + k * 0.01 - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+
+        began = session.daemon.clock()
+        overruns = session.daemon.stats.overruns
+        thread = threading.Thread(target=flood, daemon=True)
+        thread.start()
+        try:
+            while thread.is_alive():
+                await asyncio.sleep(0.05)
+        finally:
+            stop.set()
+            thread.join(2.0)
+        ended = session.daemon.clock()
+        await asyncio.sleep(0.3)
+        rows = [r for r in recorder.rows if began <= r.t <= ended]
+        rate = session.config.control.rate
+        assert sent[0] >= 0.9 * 10_000 * duration, sent[0]
+        # the loop kept its rate and kept steering
+        assert len(rows) >= 0.95 * (ended - began) * rate, (len(rows), ended - began)
+        assert all(r.enabled and r.mode is Mode.ENGAGED for r in rows)
+        assert session.daemon.stats.overruns - overruns <= 0.02 * len(rows)
+        rejected = session.daemon.core.receiver.rejections[RejectReason.UNKNOWN_ID]
+        assert rejected >= 0.9 * sent[0]
+
+    run_live(tmp_path, body)
+
+
+def test_send_failures_disable_then_ready_never_engaged(tmp_path: FilePath) -> None:
+    """The TX queue is full (ENOBUFS) for 0.3 s: the next tick is disabled, then READY."""
+
+    async def body(session: LiveSession, recorder: Recorder) -> None:
+        bus = session.daemon.can._bus
+        assert bus is not None
+        original = bus.send
+
+        def full(msg: can.Message, timeout: float | None = None) -> None:
+            raise can.CanOperationError("Transmit buffer full", error_code=errno.ENOBUFS)
+
+        failed_from = session.daemon.clock()
+        bus.send = full  # type: ignore[method-assign]
+        await asyncio.sleep(0.3)
+        bus.send = original  # type: ignore[method-assign]
+        recovered = session.daemon.clock()
+        period = 1.0 / session.config.control.rate
+        row = first_disabled(recorder.since(failed_from))
+        # the first failed send is at the next tick; the tick after it is disabled
+        assert row.t <= failed_from + 2 * period + JITTER
+        assert Fault.CAN_SEND_FAILED in row.faults
+        assert session.daemon.stats.sends_failed >= 5
+        th = session.config.supervisor
+        deadline = th.can_send_failure_window + th.fault_hold + 2.0
+        assert await wait_until(lambda: session.daemon.core.mode is Mode.READY, deadline)
+        assert_never_reengaged(recorder.rows, row.t)
+        # what the ECU saw after the queue drained: disabled set-points only
+        after = [r for r in recorder.rows if r.t > recovered + period]
+        assert after
+        assert not any(r.enabled for r in after)
+
+    run_live(tmp_path, body)
+
+
+# python-can's Notifier thread re-raises the receive error after reporting it to the loop
+# (notifier.py, _rx_thread: "Raise anyway"): the daemon handles it (link failed, reopened), the
+# thread's own traceback is python-can's.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_bus_closed_under_the_daemon_reopens_and_stays_disabled(tmp_path: FilePath) -> None:
+    """The interface goes away (bus shut down): sends fail, the link is reopened, READY."""
+
+    async def body(session: LiveSession, recorder: Recorder) -> None:
+        bus = session.daemon.can._bus
+        assert bus is not None
+        closed = session.daemon.clock()
+        bus.shutdown()
+        period = 1.0 / session.config.control.rate
+        assert await wait_until(lambda: session.daemon.core.mode is Mode.FAULT, 1.0)
+        row = first_disabled(recorder.since(closed))
+        assert row.t <= closed + 2 * period + JITTER
+        assert row.faults & {Fault.CAN_SEND_FAILED, Fault.ENCODER_STALE}
+        assert await wait_until(lambda: session.daemon.can.stats["opens"] >= 2, 3.0)
+        assert await wait_until(lambda: session.daemon.core.mode is Mode.READY, 5.0)
+        assert_never_reengaged(recorder.rows, row.t)
+
+    run_live(tmp_path, body)
+
+
+class _Never:
+    """A sensor schedule that never fires: the encoder's wire is cut."""
+
+    rate = 100.0
+
+    def due(self, t: float) -> bool:
+        return False
+
+
+def test_encoder_silent_disables_within_the_bound(tmp_path: FilePath) -> None:
+    async def body(session: LiveSession, recorder: Recorder) -> None:
+        vehicle = session.vehicle
+        schedule = vehicle._encoder
+        cut = session.daemon.clock()
+        vehicle._encoder = _Never()  # type: ignore[assignment]
+        assert await wait_until(lambda: session.daemon.core.mode is Mode.FAULT, 1.0)
+        status = session.daemon.core.receiver.source_status(MessageKind.STEER_ANGLE_SENSOR)
+        last = status.last_fresh_at
+        assert last is not None
+        assert last <= cut + 0.05
+        period = 1.0 / session.config.control.rate
+        row = first_disabled(recorder.since(cut))
+        bound = last + session.config.supervisor.encoder_max_age + 2 * period + JITTER
+        assert row.t <= bound
+        assert Fault.ENCODER_STALE in row.faults
+        await asyncio.sleep(0.3)
+        vehicle._encoder = schedule
+        assert await wait_until(lambda: session.daemon.core.mode is Mode.READY, 4.0)
+        assert_never_reengaged(recorder.rows, row.t)
+
+    run_live(tmp_path, body)
+
+
+def test_operator_override_disables_and_never_reengages(tmp_path: FilePath) -> None:
+    async def body(session: LiveSession, recorder: Recorder) -> None:
+        grabbed = session.daemon.clock()
+        session.vehicle.set_override(True)
+        assert await wait_until(lambda: session.daemon.core.mode is Mode.FAULT, 1.0)
+        period = 1.0 / session.config.control.rate
+        ecu_period = session.daemon.core.protocol.cycle_time(MessageKind.ECU_STATUS)
+        row = first_disabled(recorder.since(grabbed))
+        # the next ECU_STATUS (<= one ECU period, 20 Hz here) carries the flag
+        assert row.t <= grabbed + ecu_period + 2 * period + JITTER + 0.02
+        assert Fault.ECU_OVERRIDE in row.faults
+        assert row.angle == row.measured
+        await asyncio.sleep(0.5)
+        session.vehicle.set_override(False)
+        assert await wait_until(lambda: session.daemon.core.mode is Mode.READY, 4.0)
+        assert_never_reengaged(recorder.rows, row.t)
+
+    run_live(tmp_path, body)
