@@ -114,7 +114,8 @@ class ControlCore:
         if path is not None:
             self.load_path(path)
         self.max_position_jump = 0.5
-        self._gnss_at: float | None = None
+        self._gnss_at: float | None = None  # receipt of the last position that paired
+        self._pending_fix_at: float | None = None
         self._fix_quality: int | None = None
         self._heading_at: float | None = None
         self._ecu: EcuStatus | None = None
@@ -158,6 +159,10 @@ class ControlCore:
             self._heading_at = event.received_at
             epoch = self.estimator.on_heading(event.yaw, event.received_at)
             if epoch is not None:
+                # GNSS is fresh only when a whole epoch (position + heading) is usable: a GGA
+                # with no HDT must not keep the supervisor happy while the pose is dead-reckoned
+                # from an older epoch.
+                self._gnss_at = self._pending_fix_at
                 self.counters["epochs"] += 1
         else:
             self.counters["vtg_ignored"] += 1  # VTG course/speed is never used (wrong at low speed)
@@ -176,7 +181,7 @@ class ControlCore:
                 self.counters["position_jumps"] += 1
                 self.estimator.invalidate()
                 return
-        self._gnss_at = fix.received_at
+        self._pending_fix_at = fix.received_at
         self._fix_quality = int(fix.quality)
         self.estimator.on_position(east, north, int(fix.quality), fix.received_at)
 
@@ -209,7 +214,10 @@ class ControlCore:
         result = self._control(now)
         decision = self.supervisor.step(self._supervisor_inputs(now, result), now)
         measured = self.measured_angle(now)
-        angle = measured if measured is not None else 0.0
+        # Disabled frames carry the measured angle; once the encoder is stale, the last one it
+        # gave (an ECU ignoring the enable bit must not be sent to straight ahead).
+        last = self._steering
+        angle = measured if measured is not None else (last.angle if last is not None else 0.0)
         enabled = False
         if (
             decision.command is CommandKind.LAW
@@ -234,8 +242,8 @@ class ControlCore:
     def let_go(self, now: float) -> can.Message:
         """Disengage and return a disabled set-point at the measured angle (for shutdown)."""
         self.supervisor.request_disengage(now)
-        measured = self.measured_angle(now)
-        return self._encode_setpoint(measured if measured is not None else 0.0, False)
+        last = self._steering
+        return self._encode_setpoint(last.angle if last is not None else 0.0, False)
 
     def _encode_setpoint(self, angle: float, enabled: bool) -> can.Message:
         counter = self._setpoint_counter

@@ -602,27 +602,30 @@ CASES: tuple[Case, ...] = (
         "nmea-empty-hdt",
         "disabled",
         nmea=_replace_epoch(lambda w, now: epoch(w, now, hdt=raw_hdt(""))),
-        faults=HEADING_STALE,
+        # No heading: no epoch pairs, so GNSS goes stale first (0.25 s), before heading (0.3 s).
+        faults=HEADING_STALE | GNSS_STALE,
         ref="heading",
-        threshold=_th("heading_max_age"),
+        threshold=GNSS_MAX_AGE,
         counted=("rejected.EMPTY_HEADING",),
     ),
     Case(
         "nmea-heading-minus-5",
         "disabled",
         nmea=_replace_epoch(lambda w, now: epoch(w, now, hdt=raw_hdt("-5.0"))),
-        faults=HEADING_STALE,
+        # No heading: no epoch pairs, so GNSS goes stale first (0.25 s), before heading (0.3 s).
+        faults=HEADING_STALE | GNSS_STALE,
         ref="heading",
-        threshold=_th("heading_max_age"),
+        threshold=GNSS_MAX_AGE,
         counted=("rejected.OUT_OF_RANGE",),
     ),
     Case(
         "nmea-heading-abc",
         "disabled",
         nmea=_replace_epoch(lambda w, now: epoch(w, now, hdt=raw_hdt("abc"))),
-        faults=HEADING_STALE,
+        # No heading: no epoch pairs, so GNSS goes stale first (0.25 s), before heading (0.3 s).
+        faults=HEADING_STALE | GNSS_STALE,
         ref="heading",
-        threshold=_th("heading_max_age"),
+        threshold=GNSS_MAX_AGE,
         counted=("rejected.BAD_FIELD",),
     ),
     Case(
@@ -888,7 +891,10 @@ def test_case(tmp_path: FilePath, case: Case) -> None:
     ), sorted(out.decision.faults)
     for _, o in ticks[first:]:
         measured = o.measured_angle
-        assert o.angle == (measured if measured is not None else 0.0)
+        # the measured angle; once the encoder is stale, the last one it reported
+        assert o.angle == pytest.approx(
+            measured if measured is not None else STEERING, abs=ANGLE_LSB
+        )
         command = world.decoded(o)
         assert not command.enable
         assert command.angle == pytest.approx(o.angle, abs=ANGLE_LSB)
@@ -929,12 +935,6 @@ def test_heading_and_position_from_different_epochs_never_pair(tmp_path: FilePat
     assert not ticks[-1][1].enabled
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: runtime.py _on_fix stamps gnss_at on every GGA even when no HDT pairs with "
-    "it, so the supervisor sees fresh GNSS while the pose is dead-reckoned from an older epoch; "
-    "the set-point stays enabled until estimation.max_prediction (0.5 s), not gnss_max_age",
-)
 def test_unpaired_epochs_disable_within_the_gnss_bound(tmp_path: FilePath) -> None:
     world = World(tmp_path)
     world.engage()
@@ -946,12 +946,6 @@ def test_unpaired_epochs_disable_within_the_gnss_bound(tmp_path: FilePath) -> No
     assert out.decision.faults & {Fault.GNSS_STALE, Fault.HEADING_STALE}
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: runtime.py ControlCore.tick sends angle 0.0 in disabled frames once the "
-    "encoder is stale, not the last measured angle: an ECU that ignored the enable bit would "
-    "steer to straight ahead",
-)
 def test_disabled_angle_after_encoder_loss_is_the_last_measured_angle(tmp_path: FilePath) -> None:
     world = World(tmp_path)
     world.engage()
