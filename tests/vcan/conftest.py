@@ -70,9 +70,10 @@ CAN_EFF_FLAG = 0x80000000
 SYNC_ID = 0x1FFFFFFF  # extended ID of candump's sync frames
 _SYNC_TAG = b"\xc4\xd5"  # first two data bytes of a sync frame
 
-# The guest runs ~13x slower than the host: waits for something that must happen are long, and
-# only run out when a test is failing anyway.
-WAIT = 10.0
+# Under emulation, on a loaded machine, the guest can be 50x slower than the host (starting a
+# process that reads many files over 9p is the slowest): waits for something that must happen
+# are long, and only run out when a test is failing anyway.
+WAIT = 30.0
 
 
 def pytest_configure(config: pytest.Config) -> None:
