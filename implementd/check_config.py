@@ -1,0 +1,294 @@
+"""``implementd check-config FILE``: validate a daemon configuration without starting anything.
+
+Loads what the daemon would load at start -- the configuration, the DBC, the path file, the
+implement presets -- and checks each implement geometry against the path's curvature (H5:
+sqrt(Ts^2 + Ty^2) < 1/|c| for the path's largest |c|; conventions.md). Nothing is opened: no
+serial port, no CAN bus, no socket; the environment (serial device, CAN interface, control
+socket, telemetry and state directories) is only looked at, and a surprise there is a warning,
+since the robot's devices need not exist where the check runs.
+
+Each check prints one line, ``OK``, ``WARN``, ``FAIL`` or ``SKIP`` (not applicable), then a
+summary. What fails is what would stop the daemon or keep it from ever engaging: a DBC it
+cannot use, a path file that does not load or has no datum, a broken preset file, the active
+implement violating H5 on the path. A preset that violates H5 is a warning (the daemon refuses
+to select it on this path, but runs).
+
+Exit status: 0 when nothing failed (warnings allowed), 1 when a check failed, 2 when the
+configuration itself does not load (one line naming the key).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import stat
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path as FilePath
+from typing import TextIO
+
+from implementd.canproto import load_protocol
+from implementd.config import DaemonConfig, load_config
+from implementd.errors import ImplementdError
+from implementd.geometry import ImplementGeometry, check_h5
+from implementd.path import Path, load_path
+from implementd.presets import load_presets
+from implementd.state import MAX_STATE_BYTES, state_from_json
+
+__all__ = ["Check", "Status", "add_arguments", "check_config", "format_report", "run"]
+
+EXIT_OK, EXIT_FAILED, EXIT_CONFIG = 0, 1, 2
+_UNIX_PATH_MAX = 107  # bytes in sockaddr_un.sun_path, without the terminating NUL
+
+
+class Status(StrEnum):
+    OK = "OK"
+    WARN = "WARN"
+    FAIL = "FAIL"
+    SKIP = "SKIP"
+
+
+@dataclass(frozen=True, slots=True)
+class Check:
+    name: str
+    status: Status
+    message: str
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", help="daemon configuration TOML to check")
+
+
+def _geometry(implement: ImplementGeometry) -> str:
+    return f"'{implement.name}' (Ts {implement.ts:+.3f} m, Ty {implement.ty:+.3f} m)"
+
+
+def _radius(curvature: float) -> str:
+    return "inf" if curvature <= 0.0 else f"{1.0 / curvature:.3f} m"
+
+
+def check_config(config: DaemonConfig) -> list[Check]:
+    """Every check on a loaded configuration, in the order the daemon would meet them."""
+    checks = [
+        Check(
+            "config",
+            Status.OK,
+            f"{config.source}: law {config.control.law.value} at {config.control.rate:g} Hz, "
+            f"implement {_geometry(config.implement)}",
+        )
+    ]
+    try:
+        load_protocol(config.can.dbc)
+    except ImplementdError as err:
+        checks.append(Check("dbc", Status.FAIL, str(err)))
+    else:
+        checks.append(Check("dbc", Status.OK, str(config.can.dbc)))
+
+    path = _check_path(config, checks)
+    presets = _check_presets(config, checks)
+    curvature = path.max_abs_curvature if path is not None else None
+    if curvature is None:
+        checks.append(Check("h5 active implement", Status.SKIP, "no path to check it against"))
+    else:
+        h5 = check_h5(config.implement, curvature)
+        checks.append(Check("h5 active implement", Status.OK if h5.ok else Status.FAIL, h5.message))
+        for name, preset in presets.items():
+            h5 = check_h5(preset, curvature)
+            checks.append(
+                Check(f"h5 preset {name}", Status.OK if h5.ok else Status.WARN, h5.message)
+            )
+    _check_state(config, checks, curvature)
+    _check_environment(config, checks)
+    return checks
+
+
+def _check_state(config: DaemonConfig, checks: list[Check], curvature: float | None) -> None:
+    """What the daemon will restore over the configuration at start (law, gains, implement)."""
+    file = config.state_file
+    if file is None:
+        return
+    try:
+        raw = file.read_bytes()
+    except FileNotFoundError:
+        checks.append(Check("state", Status.OK, f"{file}: none saved yet"))
+        return
+    except OSError as err:
+        checks.append(Check("state", Status.WARN, f"{file}: cannot be read: {err}"))
+        return
+    try:
+        if len(raw) > MAX_STATE_BYTES:
+            raise ValueError(f"larger than {MAX_STATE_BYTES} bytes")
+        state = state_from_json(raw.decode("utf-8"))
+    except ValueError as err:  # ConfigError, UnicodeDecodeError
+        checks.append(
+            Check("state", Status.WARN, f"{file}: ignored at start (configuration used): {err}")
+        )
+        return
+    restored = f"restored at start: law {state.law.value}, implement {_geometry(state.implement)}"
+    if curvature is not None and not (h5 := check_h5(state.implement, curvature)).ok:
+        checks.append(
+            Check(
+                "state",
+                Status.WARN,
+                f"{file}: {restored}, but the configured implement is kept: {h5.message}",
+            )
+        )
+    else:
+        checks.append(Check("state", Status.OK, f"{file}: {restored}"))
+
+
+def _check_path(config: DaemonConfig, checks: list[Check]) -> Path | None:
+    file = config.path.file
+    if file is None:
+        checks.append(
+            Check(
+                "path",
+                Status.SKIP,
+                "no [path] file: the daemon starts without a path (load one with implementd ctl)",
+            )
+        )
+        return None
+    try:
+        path = load_path(
+            file, spacing=config.path.spacing, smoothing_length=config.path.smoothing_length
+        )
+    except ImplementdError as err:
+        checks.append(Check("path", Status.FAIL, str(err)))
+        return None
+    if path.datum is None:
+        checks.append(
+            Check(
+                "path",
+                Status.FAIL,
+                f"{file}: no datum (a local x,y file needs a '# datum: lat, lon' line): GNSS "
+                "positions cannot be placed on it",
+            )
+        )
+        return None
+    datum = path.datum
+    checks.append(
+        Check(
+            "path",
+            Status.OK,
+            f"{file}: length {path.length:.2f} m, smallest radius "
+            f"{_radius(path.max_abs_curvature)} (max |c| {path.max_abs_curvature:.4f} 1/m), "
+            f"datum {datum.latitude_deg:.7f}, {datum.longitude_deg:.7f}, {datum.height_m:.2f} m",
+        )
+    )
+    return path
+
+
+def _check_presets(config: DaemonConfig, checks: list[Check]) -> Mapping[str, ImplementGeometry]:
+    folder = config.presets_dir
+    if folder is None:
+        checks.append(Check("presets", Status.SKIP, "no implement presets directory"))
+        return {}
+    try:
+        presets = load_presets(folder)
+    except ImplementdError as err:
+        checks.append(Check("presets", Status.FAIL, str(err)))
+        return {}
+    names = ", ".join(presets) or "none"
+    checks.append(Check("presets", Status.OK, f"{len(presets)} in {folder}: {names}"))
+    return presets
+
+
+def _writable_ancestor(path: FilePath) -> FilePath | None:
+    """The nearest existing ancestor directory of ``path`` if it is writable, else None."""
+    for parent in path.parents:
+        if parent.is_dir():
+            return parent if os.access(parent, os.W_OK | os.X_OK) else None
+    return None
+
+
+def _check_environment(config: DaemonConfig, checks: list[Check]) -> None:
+    port = FilePath(config.gnss.port)
+    try:
+        mode = port.stat().st_mode
+    except OSError:
+        checks.append(
+            Check(
+                "gnss.port",
+                Status.WARN,
+                f"{port} does not exist here (receiver unplugged? the daemon waits for it)",
+            )
+        )
+    else:
+        kind = "character device" if stat.S_ISCHR(mode) else "not a character device"
+        status = Status.OK if stat.S_ISCHR(mode) else Status.WARN
+        checks.append(Check("gnss.port", status, f"{port} ({kind})"))
+
+    if config.can.interface == "socketcan":
+        net = FilePath("/sys/class/net") / config.can.channel
+        checks.append(
+            Check("can.channel", Status.OK, f"{config.can.channel} exists")
+            if net.exists()
+            else Check(
+                "can.channel",
+                Status.WARN,
+                f"no network interface {config.can.channel} here (the daemon retries)",
+            )
+        )
+
+    socket_path = config.control_socket.socket
+    if str(socket_path) not in ("", "."):
+        length = len(os.fsencode(socket_path))
+        if length > _UNIX_PATH_MAX:
+            checks.append(
+                Check(
+                    "control.socket",
+                    Status.FAIL,
+                    f"{socket_path} is {length} bytes, longer than a Unix socket path may be "
+                    f"({_UNIX_PATH_MAX})",
+                )
+            )
+        elif not socket_path.parent.is_dir():
+            checks.append(
+                Check(
+                    "control.socket",
+                    Status.WARN,
+                    f"directory {socket_path.parent} does not exist now (the daemon needs it at "
+                    "start; systemd's RuntimeDirectory= creates /run/implementd)",
+                )
+            )
+        else:
+            checks.append(Check("control.socket", Status.OK, str(socket_path)))
+
+    for name, file in (
+        ("telemetry.file", config.telemetry.file),
+        ("state.file", config.state_file),
+    ):
+        if file is None:
+            continue
+        if _writable_ancestor(file) is None:
+            checks.append(
+                Check(name, Status.WARN, f"{file}: its directory is not writable by this user")
+            )
+        else:
+            checks.append(Check(name, Status.OK, str(file)))
+
+
+def format_report(checks: list[Check]) -> str:
+    width = max(len(check.name) for check in checks)
+    lines = [f"{check.status.value:<5} {check.name:<{width}}  {check.message}" for check in checks]
+    failed = sum(check.status is Status.FAIL for check in checks)
+    warned = sum(check.status is Status.WARN for check in checks)
+    lines.append(
+        f"{len(checks)} checks: {failed} failed, {warned} warning{'s' if warned != 1 else ''}"
+    )
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace, out: TextIO | None = None) -> int:
+    """The ``implementd check-config`` command; exit status as in the module docstring."""
+    stream = out if out is not None else sys.stdout
+    try:
+        config = load_config(args.file)
+    except ImplementdError as err:
+        print(f"implementd: error: {err}", file=sys.stderr)
+        return EXIT_CONFIG
+    checks = check_config(config)
+    print(format_report(checks), file=stream)
+    return EXIT_FAILED if any(check.status is Status.FAIL for check in checks) else EXIT_OK

@@ -1,0 +1,289 @@
+"""``implementd check-config``: good and broken configurations, DBCs, paths and presets, and H5
+of every geometry against the path's tightest turn."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import os
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from implementd.check_config import Status, add_arguments, check_config, format_report, run
+from implementd.config import load_config
+
+REPO = Path(__file__).resolve().parents[1]
+DBC = REPO / "dbc" / "implementd.dbc"
+PRESETS = REPO / "config" / "implements"
+
+
+def _corpora_root() -> Path:
+    override = os.environ.get("IMPLEMENTD_CORPORA")
+    if override:
+        return Path(override)
+    return Path(__file__).resolve().parents[2] / "shared" / "corpora"
+
+
+TESLA_DBC = _corpora_root() / "dbc" / "tesla_can.dbc"
+
+
+def write_path(file: Path, radius: float, *, datum: bool = True) -> Path:
+    """20 m east, a 90 degree left arc of ``radius``, 20 m north; local x,y every 0.1 m."""
+    points = [(0.1 * k, 0.0) for k in range(200)]
+    steps = max(8, math.ceil(radius * math.pi / 2 / 0.1))
+    for k in range(steps + 1):
+        a = -math.pi / 2 + (math.pi / 2) * k / steps
+        points.append((20.0 + radius * math.cos(a), radius + radius * math.sin(a)))
+    points += [(20.0 + radius, radius + 0.1 * k) for k in range(1, 201)]
+    lines = ["# datum: 45.7597, 3.1106, 400.0"] if datum else []
+    lines += ["x,y", *(f"{x:.6f},{y:.6f}" for x, y in points)]
+    file.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return file
+
+
+def write_config(
+    folder: Path,
+    *,
+    dbc: Path = DBC,
+    path_file: Path | None = None,
+    implement: str = 'ts = -2.5\nty = -0.5\nname = "rear-weeder"',
+    extra: str = "",
+    presets: bool = True,
+) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    if presets and not (folder / "implements").exists():
+        shutil.copytree(PRESETS, folder / "implements")
+    path_line = f'file = "{path_file}"\nsmoothing_length = 0.0' if path_file else ""
+    file = folder / "implementd.toml"
+    file.write_text(
+        f"""
+[gnss]
+port = "/dev/null"
+[can]
+interface = "virtual"
+channel = "check"
+dbc = "{dbc}"
+[control]
+socket = ""
+[implement]
+{implement}
+[path]
+{path_line}
+{extra}
+""",
+        encoding="utf-8",
+    )
+    return file
+
+
+def check(file: Path) -> tuple[int, str]:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    out = io.StringIO()
+    status = run(parser.parse_args([str(file)]), out)
+    return status, out.getvalue()
+
+
+def line(report: str, name: str) -> str:
+    """The report row of the check called ``name`` (after the 6-character status column)."""
+    found = [row for row in report.splitlines() if row[6:].startswith(name + " ")]
+    assert len(found) == 1, (name, report)
+    return found[0]
+
+
+def test_good_configuration_passes(tmp_path: Path) -> None:
+    path_file = write_path(tmp_path / "field.csv", radius=8.0)
+    status, report = check(write_config(tmp_path, path_file=path_file))
+    assert status == 0, report
+    for name in ("config", "dbc", "path", "presets", "h5 active implement"):
+        assert line(report, name).startswith("OK"), report
+    path_line = line(report, "path")
+    numbers = re.search(r"length ([0-9.]+) m, smallest radius ([0-9.]+) m", path_line)
+    assert numbers is not None, path_line
+    assert float(numbers[1]) == pytest.approx(20.0 + 8.0 * math.pi / 2 + 20.0, abs=0.05)
+    assert float(numbers[2]) == pytest.approx(8.0, rel=0.01)
+    assert "5 in" in line(report, "presets")
+    active = line(report, "h5 active implement")
+    assert "2.550 m < smallest path radius 1/|c| = 7.9" in active
+    for preset in ("front-hoe", "inter-row-hoe", "rear-axle", "rear-weeder", "side-mower"):
+        assert line(report, f"h5 preset {preset}").startswith("OK")
+    assert report.splitlines()[-1].endswith("0 failed, 0 warnings")
+
+
+def test_a_typo_key_exits_2_with_one_line_naming_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    file = write_config(tmp_path, extra="[control_typo]\nlaw = 'classical'\n")
+    status, report = check(file)
+    assert status == 2
+    assert report == ""
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "control_typo" in err
+    file.write_text(file.read_text().replace("[control]\n", "[control]\nlaww = 'x'\n"))
+    file.write_text(file.read_text().replace("[control_typo]\nlaw = 'classical'\n", ""))
+    assert check(file)[0] == 2
+    assert "control.laww" in capsys.readouterr().err
+
+
+def test_a_dbc_cantools_refuses_fails_and_the_rest_is_still_checked(tmp_path: Path) -> None:
+    if not TESLA_DBC.is_file():
+        pytest.skip(f"DBC corpus not found at {TESLA_DBC} (set IMPLEMENTD_CORPORA)")
+    path_file = write_path(tmp_path / "field.csv", radius=8.0)
+    status, report = check(write_config(tmp_path, dbc=TESLA_DBC, path_file=path_file))
+    assert status == 1
+    dbc = line(report, "dbc")
+    assert dbc.startswith("FAIL")
+    assert "tesla_can.dbc" in dbc
+    assert "cantools refuses" in dbc
+    assert line(report, "path").startswith("OK")
+    assert line(report, "h5 active implement").startswith("OK")
+    assert "1 failed" in report.splitlines()[-1]
+
+
+def test_a_missing_dbc_fails(tmp_path: Path) -> None:
+    status, report = check(write_config(tmp_path, dbc=tmp_path / "nope.dbc"))
+    assert status == 1
+    assert "DBC file not found" in line(report, "dbc")
+
+
+def test_a_path_too_tight_for_the_implement_fails_with_both_numbers(tmp_path: Path) -> None:
+    path_file = write_path(tmp_path / "tight.csv", radius=2.0)
+    status, report = check(write_config(tmp_path, path_file=path_file))
+    assert status == 1, report
+    active = line(report, "h5 active implement")
+    assert active.startswith("FAIL")
+    assert "sqrt(Ts^2 + Ty^2) = 2.550 m >= smallest path radius 1/|c| = 2.000 m" in active
+    assert "smallest radius 2.000 m" in line(report, "path")
+    # Presets: the weeder (2.55 m) violates H5 too -> a warning; the others fit in 2 m.
+    assert line(report, "h5 preset rear-weeder").startswith("WARN")
+    for preset in ("front-hoe", "inter-row-hoe", "rear-axle", "side-mower"):
+        assert line(report, f"h5 preset {preset}").startswith("OK"), preset
+
+
+def test_a_preset_violating_h5_is_only_a_warning(tmp_path: Path) -> None:
+    path_file = write_path(tmp_path / "tight.csv", radius=2.0)
+    file = write_config(tmp_path, path_file=path_file, implement='preset = "front-hoe"')
+    status, report = check(file)
+    assert status == 0, report
+    assert line(report, "h5 active implement").startswith("OK")
+    assert "'front-hoe'" in line(report, "h5 active implement")
+    assert line(report, "h5 preset rear-weeder").startswith("WARN")
+    assert "0 failed, 1 warning" in report.splitlines()[-1]
+
+
+def test_path_problems_fail(tmp_path: Path) -> None:
+    no_datum = write_path(tmp_path / "local.csv", radius=8.0, datum=False)
+    status, report = check(write_config(tmp_path / "a", path_file=no_datum))
+    assert status == 1
+    assert "no datum" in line(report, "path")
+    assert line(report, "h5 active implement").startswith("SKIP")
+    status, report = check(write_config(tmp_path / "b", path_file=tmp_path / "missing.csv"))
+    assert status == 1
+    assert line(report, "path").startswith("FAIL")
+    assert "missing.csv" in line(report, "path")
+
+
+def test_a_broken_preset_file_fails(tmp_path: Path) -> None:
+    file = write_config(tmp_path)
+    (tmp_path / "implements" / "bad.toml").write_text('name = "bad"\ndescription = ""\nts = 1\n')
+    status, report = check(file)
+    assert status == 1
+    presets = line(report, "presets")
+    assert presets.startswith("FAIL")
+    assert "bad.toml: ty" in presets
+    # Selecting a preset loads the directory while loading the config: then it does not load.
+    file.write_text(file.read_text().replace('name = "rear-weeder"', ""))
+    file.write_text(file.read_text().replace("ts = -2.5\nty = -0.5", 'preset = "front-hoe"'))
+    assert check(file)[0] == 2
+
+
+def test_no_presets_directory_and_no_path_are_skipped(tmp_path: Path) -> None:
+    status, report = check(write_config(tmp_path, presets=False))
+    assert status == 0
+    assert line(report, "presets").startswith("SKIP")
+    assert line(report, "path").startswith("SKIP")
+
+
+def test_saved_state_is_reported_with_its_h5(tmp_path: Path) -> None:
+    path_file = write_path(tmp_path / "tight.csv", radius=2.0)
+    state = tmp_path / "state.json"
+    file = write_config(
+        tmp_path,
+        path_file=path_file,
+        implement='preset = "rear-axle"',
+        extra=f'[state]\nfile = "{state}"\n',
+    )
+    status, report = check(file)
+    assert status == 0
+    assert "none saved yet" in line(report, "state")
+    document = {
+        "format": "implementd-state",
+        "version": 1,
+        "law": "classical",
+        "gains": {"k_y": 0.21, "k_theta": 0.63, "kp": 0.1323, "kd": 0.63},
+        "implement": {"name": "rear-weeder", "description": "", "ts": -2.5, "ty": -0.5},
+    }
+    state.write_text(json.dumps(document))
+    status, report = check(file)
+    assert status == 0
+    saved = line(report, "state")
+    assert saved.startswith("WARN")
+    assert "law classical" in saved
+    assert "configured implement is kept" in saved
+    state.write_text("{broken")
+    assert "ignored at start" in line(check(file)[1], "state")
+
+
+def test_environment_surprises_are_warnings(tmp_path: Path) -> None:
+    file = write_config(
+        tmp_path,
+        extra=f'[telemetry]\nfile = "{tmp_path / "t" / "telemetry.csv"}"\n',
+    )
+    text = file.read_text().replace('port = "/dev/null"', f'port = "{tmp_path / "ttyX"}"')
+    text = text.replace('socket = ""', f'socket = "{tmp_path / "run" / "c.sock"}"')
+    file.write_text(text)
+    status, report = check(file)
+    assert status == 0
+    assert line(report, "gnss.port").startswith("WARN")
+    assert line(report, "control.socket").startswith("WARN")
+    assert line(report, "telemetry.file").startswith("OK")
+    long_socket = tmp_path / ("x" * 120) / "c.sock"
+    file.write_text(text.replace(str(tmp_path / "run" / "c.sock"), str(long_socket)))
+    status, report = check(file)
+    assert status == 1
+    assert line(report, "control.socket").startswith("FAIL")
+
+
+@settings(
+    max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    ts=st.floats(-6.0, 6.0),
+    ty=st.floats(-4.0, 4.0),
+    radius=st.floats(1.5, 12.0),
+)
+def test_h5_status_follows_reach_against_the_tightest_radius(
+    tmp_path_factory: pytest.TempPathFactory, ts: float, ty: float, radius: float
+) -> None:
+    folder = tmp_path_factory.mktemp("h5")
+    path_file = write_path(folder / "p.csv", radius=radius)
+    file = write_config(
+        folder, path_file=path_file, implement=f"ts = {ts!r}\nty = {ty!r}", presets=False
+    )
+    config = load_config(file)
+    checks = {c.name: c for c in check_config(config)}
+    reach = math.hypot(ts, ty)
+    active = checks["h5 active implement"]
+    if abs(reach - radius) > 0.02 * radius:  # the sampled arc's radius is radius to ~1 %
+        assert (active.status is Status.OK) == (reach < radius), active.message
+    assert f"{reach:.3f} m" in active.message
+    report = format_report(list(checks.values()))
+    assert ("FAIL" in report) == (active.status is Status.FAIL)
