@@ -1,0 +1,501 @@
+"""Failure behaviour of ``implementd run`` as a real process: signals, kill -9, socket floods.
+
+The daemon runs as the CLI runs it under systemd (``python -m implementd.cli run --config``) in
+a child process. CAN has to cross the process boundary without a network: python-can's
+``virtual`` bus is in-process, ``udp_multicast`` needs a multicast group and there is no vcan on
+this machine, so the daemon speaks **slcan** (python-can's serial-line CAN, the protocol of
+USB-CAN adapters) over a pseudo-terminal. This test process plays the adapter and the bus: it
+relays the slcan lines between the daemon's pty and a second pty on which the live vehicle
+simulator (also slcan) sits, and records every STEER_CMD the daemon puts on the wire with its
+time of arrival. NMEA reaches the daemon over the simulator's own pty, as in the live tests.
+
+Cases that do not need a vehicle (kill -9 while saving, configuration errors) run the daemon on
+a virtual bus of its own with no receiver at all.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import random
+import signal
+import sys
+import tempfile
+import time
+import tty
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass, field
+from pathlib import Path as FilePath
+
+import can
+import pytest
+
+from implementd.canproto import CanReceiver, MessageKind, Node, SetpointCommand, load_protocol
+from implementd.sim.demo import DEFAULT_DATUM, write_daemon_config, write_path_csv
+from implementd.sim.live import LiveSettings, LiveVehicle
+from implementd.sim.scenario import load_scenario
+from implementd.state import state_from_json
+
+pytestmark = pytest.mark.integration
+
+REPO = FilePath(__file__).resolve().parents[1]
+SCENARIO = REPO / "config" / "scenarios" / "live-short.toml"
+DBC = REPO / "dbc" / "implementd.dbc"
+# The daemon's slcan writes flush (tcdrain) on every frame: its loop depends on this process
+# reading the pty promptly, so CAN staleness gets the same headroom as in the live tests.
+EXTRA = "ecu_max_age = 0.5"
+
+
+def short_dir() -> FilePath:
+    """AF_UNIX paths are limited to 107 bytes: pytest's tmp_path may be longer."""
+    return FilePath(tempfile.mkdtemp(prefix="impd-p-"))
+
+
+@dataclass
+class Pty:
+    master: int
+    slave: int
+    link: FilePath
+
+    @classmethod
+    def open(cls, link: FilePath) -> Pty:
+        master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no CR/LF translation before the daemon opens it
+        os.set_blocking(master, False)
+        link.symlink_to(os.ttyname(slave))
+        return cls(master, slave, link)
+
+    def close(self) -> None:
+        for fd in (self.master, self.slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        with contextlib.suppress(OSError):
+            self.link.unlink()
+
+
+@dataclass
+class Wire:
+    """The bus between the daemon's slcan pty and the vehicle's: a relay that records."""
+
+    daemon: Pty
+    vehicle: Pty
+    protocol: object
+    setpoints: list[tuple[float, bool, float]] = field(default_factory=list)
+    rejected: int = 0
+    eof: float | None = None
+    _pending: bytearray = field(default_factory=bytearray)
+
+    def __post_init__(self) -> None:
+        protocol = load_protocol(DBC)
+        self.receiver = CanReceiver(protocol, node=Node.VEHICLE_ECU)
+        self.steer_id = f"t{protocol.frame_id(MessageKind.STEER_CMD):03X}"
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        loop.add_reader(self.daemon.master, self._from_daemon)
+        loop.add_reader(self.vehicle.master, self._from_vehicle)
+        self.loop = loop
+
+    def stop(self) -> None:
+        for fd in (self.daemon.master, self.vehicle.master):
+            with contextlib.suppress(Exception):
+                self.loop.remove_reader(fd)
+
+    def _from_daemon(self) -> None:
+        try:
+            data = os.read(self.daemon.master, 65536)
+        except OSError:
+            data = b""
+        if not data:  # the daemon closed its end (EIO on a pty master): nothing more comes
+            self.eof = time.monotonic()
+            self.loop.remove_reader(self.daemon.master)
+            return
+        now = time.monotonic()
+        self._pending += data
+        *lines, rest = self._pending.split(b"\r")
+        self._pending = bytearray(rest)
+        for line in lines:
+            text = line.decode("ascii", "replace")
+            if text.startswith(self.steer_id) and len(text) == 5 + 16:
+                msg = can.Message(
+                    arbitration_id=int(text[1:4], 16),
+                    data=bytes.fromhex(text[5:]),
+                    is_extended_id=False,
+                )
+                reading = self.receiver.accept(msg, now)
+                if isinstance(reading, SetpointCommand):
+                    self.setpoints.append((now, reading.enable, reading.angle))
+                else:
+                    self.rejected += 1
+        with contextlib.suppress(BlockingIOError, OSError):
+            os.write(self.vehicle.master, data)
+
+    def _from_vehicle(self) -> None:
+        try:
+            data = os.read(self.vehicle.master, 65536)
+        except OSError:
+            return
+        with contextlib.suppress(BlockingIOError, OSError):
+            os.write(self.daemon.master, data)
+
+
+async def control(socket: FilePath, payload: dict[str, object], timeout: float = 5.0) -> dict:  # type: ignore[type-arg]
+    reader, writer = await asyncio.wait_for(asyncio.open_unix_connection(str(socket)), timeout)
+    try:
+        writer.write(json.dumps(payload).encode() + b"\n")
+        await writer.drain()
+        reply = json.loads(await asyncio.wait_for(reader.readline(), timeout))
+    finally:
+        writer.close()
+        with contextlib.suppress(Exception):
+            await writer.wait_closed()
+    assert isinstance(reply, dict)
+    return reply
+
+
+async def wait_for_status(
+    socket: FilePath,
+    condition: Callable[[dict], bool],
+    timeout: float,  # type: ignore[type-arg]
+) -> dict | None:  # type: ignore[type-arg]
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError, asyncio.TimeoutError, ValueError):
+            status = await control(socket, {"cmd": "status"}, timeout=1.0)
+            if condition(status):
+                return status
+        await asyncio.sleep(0.05)
+    return None
+
+
+async def spawn(config: FilePath, log: FilePath) -> asyncio.subprocess.Process:
+    handle = log.open("ab")
+    try:
+        return await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-m",
+            "implementd.cli",
+            "run",
+            "--config",
+            str(config),
+            "--log-level",
+            "warning",
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=handle,
+            stderr=handle,
+        )
+    finally:
+        handle.close()
+
+
+@dataclass
+class Rig:
+    wire: Wire
+    vehicle: LiveVehicle
+    process: asyncio.subprocess.Process
+    socket: FilePath
+    log: FilePath
+    rate: float
+
+
+@contextlib.asynccontextmanager
+async def rig(workdir: FilePath) -> AsyncIterator[Rig]:
+    """The daemon (child process, slcan) engaged on the live vehicle (this process)."""
+    scenario = load_scenario(SCENARIO)
+    run = scenario.runs[0]
+    datum = scenario.path.datum or DEFAULT_DATUM
+    daemon_pty = Pty.open(workdir / "can-daemon")
+    vehicle_pty = Pty.open(workdir / "can-vehicle")
+    wire = Wire(daemon_pty, vehicle_pty, None)
+    loop = asyncio.get_running_loop()
+    wire.start(loop)
+    vehicle = LiveVehicle(
+        scenario,
+        run,
+        LiveSettings(
+            serial_link=workdir / "gnss-tty",
+            can_interface="slcan",
+            can_channel=str(vehicle_pty.link),
+            datum=datum,
+            speed=1.0,
+        ),
+    )
+    path_file = workdir / "path.csv"
+    write_path_csv(scenario.path, path_file, datum)
+    socket = workdir / "control.sock"
+    config = workdir / "implementd.toml"
+    write_daemon_config(
+        config,
+        serial_link=workdir / "gnss-tty",
+        can_interface="slcan",
+        can_channel=str(daemon_pty.link),
+        path_file=path_file,
+        scenario=scenario,
+        run=run,
+        control_rate=50.0,
+        control_socket=socket,
+        extra=EXTRA,
+    )
+    vehicle_task = asyncio.create_task(vehicle.run(duration=120.0))
+    await vehicle.wait_ready()  # python-can's slcan sleeps 2 s after opening the port
+    log = workdir / "daemon.log"
+    process = await spawn(config, log)
+    try:
+        ready = await wait_for_status(socket, lambda s: s["mode"] == "ready", 20.0)
+        assert ready is not None, log.read_text()[-3000:]
+        reply = await control(socket, {"cmd": "engage"})
+        assert reply["ok"], reply
+        yield Rig(wire, vehicle, process, socket, log, 50.0)
+    finally:
+        if process.returncode is None:
+            process.kill()
+            await process.wait()
+        vehicle.stop()
+        await vehicle_task
+        wire.stop()
+        daemon_pty.close()
+        vehicle_pty.close()
+
+
+def test_sigterm_while_engaged_sends_disabled_frames_before_letting_go() -> None:
+    workdir = short_dir()
+
+    async def main() -> tuple[float, list[tuple[float, bool, float]], int, float, float | None]:
+        async with rig(workdir) as r:
+            await asyncio.sleep(1.5)
+            assert r.wire.setpoints[-1][1], "not steering before the signal"
+            wheel = r.vehicle.truth.steering_angle
+            sent = time.monotonic()
+            r.process.send_signal(signal.SIGTERM)
+            code = await asyncio.wait_for(r.process.wait(), 10.0)
+            await asyncio.sleep(0.2)
+            return sent, list(r.wire.setpoints), code, wheel, r.wire.eof
+
+    sent, frames, code, wheel, eof = asyncio.run(main())
+    assert code == 0
+    after = [f for f in frames if f[0] >= sent]
+    assert after, "no frame after the signal"
+    first_off = next(i for i, f in enumerate(after) if not f[1])
+    # at most the tick already under way goes out enabled; then disabled frames only
+    assert first_off <= 1, after[:5]
+    assert not any(enabled for _, enabled, _ in after[first_off:])
+    assert len(after) - first_off >= 3  # the daemon's let-go burst
+    assert after[first_off][0] - sent <= 0.2
+    for _, _, angle in after[first_off:]:
+        assert angle == pytest.approx(wheel, abs=math.radians(1.0))  # the measured angle
+    if eof is not None:  # the bus closed after the last frame, not before
+        assert eof >= after[-1][0]
+
+
+FLOODER = r"""
+import asyncio, random, sys, time
+socket, duration, clients = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
+garbage = [
+    b"\x00\xff" * 100 + b"\n",
+    b"{" * 500 + b"\n",
+    b'{"cmd": "geometry", "ts": 1e999, "ty": 0}\n',
+    b'{"cmd": "engage", "cmd": "engage"}\n',
+    b'{"cmd": "law", "law": "' + b"x" * 1000 + b'"}\n',
+    b"[1, 2, 3]\n",
+    bytes(random.Random(1).randrange(256) for _ in range(2000)).replace(b"\n", b"") + b"\n",
+]
+replies = [0]
+async def client(stop):
+    while time.monotonic() < stop:
+        try:
+            reader, writer = await asyncio.open_unix_connection(socket)
+        except OSError:
+            await asyncio.sleep(0.01)
+            continue
+        try:
+            while time.monotonic() < stop:
+                for line in garbage:
+                    writer.write(line)
+                await writer.drain()
+                for _ in garbage:
+                    if not await asyncio.wait_for(reader.readline(), 2.0):
+                        raise ConnectionError
+                    replies[0] += 1
+        except (OSError, ConnectionError, asyncio.TimeoutError):
+            pass
+        finally:
+            writer.close()
+async def main():
+    stop = time.monotonic() + duration
+    await asyncio.gather(*(client(stop) for _ in range(clients)))
+asyncio.run(main())
+print(replies[0])
+"""
+
+
+def test_control_socket_flood_while_engaged_keeps_the_loop_rate() -> None:
+    """Four clients (another process) send garbage as fast as the socket takes it for 3 s."""
+    workdir = short_dir()
+    duration = 3.0
+
+    async def main() -> tuple[list[tuple[float, bool, float]], float, float, int, dict]:  # type: ignore[type-arg]
+        async with rig(workdir) as r:
+            await asyncio.sleep(0.5)
+            began = time.monotonic()
+            flooder = await asyncio.create_subprocess_exec(
+                sys.executable,
+                "-c",
+                FLOODER,
+                str(r.socket),
+                str(duration),
+                "4",
+                stdout=asyncio.subprocess.PIPE,
+            )
+            out, _ = await asyncio.wait_for(flooder.communicate(), duration + 20.0)
+            ended = time.monotonic()
+            status = await control(r.socket, {"cmd": "status"})
+            return list(r.wire.setpoints), began, ended, int(out.decode().strip()), status
+
+    frames, began, ended, replies, status = asyncio.run(main())
+    window = [f for f in frames if began <= f[0] <= ended]
+    assert replies > 1000, replies
+    assert len(window) >= 0.95 * (ended - began) * 50.0, (len(window), ended - began)
+    assert all(enabled for _, enabled, _ in window)
+    assert status["mode"] == "engaged"
+    assert status["geometry"]["ts"] == -2.5
+    assert status["requests"]["error.bad_json"] > 0
+
+
+def _state_config(workdir: FilePath, state: FilePath, socket: FilePath) -> FilePath:
+    path_file = workdir / "path.csv"
+    path_file.write_text(
+        f"# datum: {DEFAULT_DATUM.latitude_deg}, {DEFAULT_DATUM.longitude_deg}, 0\n"
+        "x,y\n0,0\n100,0\n"
+    )
+    config = workdir / "implementd.toml"
+    config.write_text(
+        f"""
+[gnss]
+port = "{workdir / "no-receiver"}"
+[can]
+interface = "virtual"
+channel = "kill-{os.getpid()}-{id(workdir)}"
+dbc = "{DBC}"
+[control]
+socket = "{socket}"
+[path]
+file = "{path_file}"
+[state]
+file = "{state}"
+"""
+    )
+    return config
+
+
+@pytest.mark.slow
+def test_sigkill_while_saving_never_leaves_a_half_written_state_file() -> None:
+    """kill -9 at random instants while geometry changes are being saved, then restart."""
+    workdir = short_dir()
+    state = workdir / "state.json"
+    socket = workdir / "control.sock"
+    config = _state_config(workdir, state, socket)
+    log = workdir / "daemon.log"
+    rng = random.Random(7)
+    rounds = 5
+
+    async def one_round(index: int) -> tuple[float | None, float | None, float | None]:
+        """Returns (last acknowledged ts, in-flight ts, ts the restarted daemon reports)."""
+        process = await spawn(config, log)
+        try:
+            assert await wait_for_status(socket, lambda s: True, 20.0) is not None, log.read_text()
+            acked: float | None = None
+            in_flight: float | None = None
+            kill_at = time.monotonic() + rng.uniform(0.05, 0.6)
+            reader, writer = await asyncio.open_unix_connection(str(socket))
+            k = 0
+            try:
+                while time.monotonic() < kill_at:
+                    k += 1
+                    ts = round(-1.0 - (index * 1000 + k) % 997 / 1000.0, 3)
+                    in_flight = ts
+                    writer.write(json.dumps({"cmd": "geometry", "ts": ts, "ty": -0.5}).encode())
+                    writer.write(b"\n")
+                    await writer.drain()
+                    reply = json.loads(await reader.readline())
+                    assert reply["ok"], reply
+                    assert reply["persisted"], reply
+                    acked, in_flight = ts, None
+                # one more request on the wire, then kill -9 before (or while) it is answered
+                ts = round(-1.0 - (index * 1000 + k + 1) % 997 / 1000.0, 3)
+                in_flight = ts
+                writer.write(json.dumps({"cmd": "geometry", "ts": ts, "ty": -0.5}).encode() + b"\n")
+                await writer.drain()
+                await asyncio.sleep(rng.uniform(0.0, 0.004))
+                process.send_signal(signal.SIGKILL)
+                await process.wait()
+            finally:
+                writer.close()
+        finally:
+            if process.returncode is None:
+                process.kill()
+                await process.wait()
+        # the file is whole: it parses and validates (a temp file may be left; never read)
+        saved = state_from_json(state.read_text(encoding="utf-8")).implement.ts
+        assert saved in {acked, in_flight}, (saved, acked, in_flight)
+        # and the restarted daemon runs on it
+        process = await spawn(config, log)
+        try:
+            status = await wait_for_status(socket, lambda s: True, 20.0)
+            assert status is not None, log.read_text()
+            assert status["state"]["problem"] is None, status["state"]
+            reported = status["geometry"]["ts"]
+            process.send_signal(signal.SIGTERM)
+            assert await asyncio.wait_for(process.wait(), 10.0) == 0
+        finally:
+            if process.returncode is None:
+                process.kill()
+                await process.wait()
+        return acked, in_flight, reported
+
+    async def main() -> list[tuple[float | None, float | None, float | None]]:
+        return [await one_round(i) for i in range(rounds)]
+
+    results = asyncio.run(main())
+    for acked, in_flight, reported in results:
+        assert reported in {acked, in_flight}
+    assert sum(1 for a, _, _ in results if a is not None) >= rounds - 1
+
+
+@pytest.mark.parametrize(
+    ("section", "line", "key"),
+    [
+        ("control", 'rate = "fast"', "control.rate"),
+        ("supervisor", "gnss_late = -1.0", "supervisor.gnss_late"),
+        ("vehicle", "wheelbase_m = 1.2", "vehicle.wheelbase_m"),
+        ("can", 'dbc = "/nonexistent/implementd.dbc"', "implementd.dbc"),
+    ],
+)
+def test_bad_configuration_exits_2_with_one_line_naming_the_key(
+    tmp_path: FilePath, section: str, line: str, key: str
+) -> None:
+    import subprocess
+
+    socket = short_dir() / "control.sock"
+    base = _state_config(tmp_path, tmp_path / "state.json", socket).read_text()
+    if line.startswith("dbc = "):
+        text = base.replace(f'dbc = "{DBC}"', line)
+    elif f"[{section}]" in base:
+        text = base.replace(f"[{section}]\n", f"[{section}]\n{line}\n", 1)
+    else:
+        text = base + f"\n[{section}]\n{line}\n"
+    file = tmp_path / "bad.toml"
+    file.write_text(text)
+    done = subprocess.run(
+        [sys.executable, "-m", "implementd.cli", "run", "--config", str(file)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    assert key in lines[0]
+    assert "Traceback" not in done.stderr
