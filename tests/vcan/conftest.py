@@ -28,7 +28,14 @@ Fixtures (function scope)
 ``candump`` -> factory ``(*args) -> Candump``
     Starts ``candump -L [args] IFNAME`` (can-utils) and returns once candump is seen receiving
     (it echoes a sync frame, see :data:`SYNC_ID`); ``frames()`` / ``wait_for(pred)`` give the
-    parsed lines captured since then (sync frames left out). Stopped after the test.
+    parsed lines captured since then (:class:`CandumpFrame`, sync frames left out; ``.line`` is
+    the raw text, ``.to_message()`` a can.Message). ``args`` are candump options (e.g. ``-e``),
+    not a filter: the sync frame must get through. Stopped after the test.
+
+Types and the generous timeout :data:`WAIT` can be imported for annotations and waits:
+``from .conftest import WAIT, Candump, CandumpFrame, VcanLink``. Subprocesses (a daemon, the
+simulator) inherit ``IMPLEMENTD_VCAN``; in the emulated guest each new Python process that
+imports implementd takes 5-40 s to start (file reads over 9p), so wait for readiness, not time.
 
 What the kernel does to open sockets (6.1, recorded by test_vcan_smoke): while the link is down,
 send raises ``can.CanOperationError`` with ``error_code == errno.ENETDOWN`` (from an OSError);
