@@ -401,6 +401,37 @@ class Soak:
             await asyncio.sleep(0.5)
         return False
 
+    async def watch(self, seconds: float, until: Callable[[], bool] | None = None) -> bool:
+        """Wait ``seconds`` (or until ``until()``) while engaged, handling any drop-out the
+        soak did not cause at once, before the vehicle, steered by nobody, leaves the path."""
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            if self.daemon.core.mode is not Mode.ENGAGED and not await self.dropout():
+                return False
+            if until is not None and until():
+                return True
+            await asyncio.sleep(0.01)
+        return until is None
+
+    async def dropout(self) -> bool:
+        """A fault the daemon found on its own (on a shared machine, a stall of this process
+        makes the encoder look silent). It must still be handled safely: disabled, READY, and
+        never re-engaged by itself."""
+        since = self.ticks.disabled_since or self.clock()
+        dropout = Outcome("not_injected", since, False, detected=True)
+        dropout.faults = self.ticks.first_faults
+        dropout.note = f"max lateness so far {self.daemon.stats.max_lateness * 1e3:.0f} ms"
+        ready = await wait_for(lambda: self.daemon.core.mode is Mode.READY, 20.0)
+        dropout.ready_after = (self.clock() - since) if ready else None
+        dropout.reengaged_by_itself = self.steer.enabled_between(since, self.clock()) > 0
+        self.dropouts.append(dropout)
+        self.ticks.arm()
+        if not await self.engage():
+            self.stuck = f"could not re-engage after a fault not injected: {dropout.faults}"
+            return False
+        self.ticks.arm()
+        return True
+
     async def run(self, duration: float) -> None:
         loop = asyncio.get_running_loop()
         self.steer.start(loop)
@@ -410,29 +441,14 @@ class Soak:
             return
         self.ticks.arm()
         while time.monotonic() < end:
-            await asyncio.sleep(self.rng.uniform(2.0, 6.0))
+            if not await self.watch(self.rng.uniform(2.0, 6.0)):
+                return
             if time.monotonic() >= end:
                 break
-            if not await wait_for(lambda: self.on_straight(12.0), 60.0):
-                self.stuck = "no straight with room ahead"
+            if not await self.watch(60.0, until=lambda: self.on_straight(12.0)):
+                if self.stuck is None:
+                    self.stuck = "no straight with room ahead"
                 return
-            if self.daemon.core.mode is not Mode.ENGAGED:
-                # Not injected: a fault the daemon found on its own (on a shared machine, a
-                # stall of this process makes the encoder look silent). It must still have
-                # been handled safely: disabled, and never re-engaged by itself.
-                since = self.ticks.disabled_since or self.clock()
-                dropout = Outcome("not_injected", since, False, detected=True)
-                dropout.faults = self.ticks.first_faults
-                dropout.note = f"max lateness so far {self.daemon.stats.max_lateness * 1e3:.0f} ms"
-                ready = await wait_for(lambda: self.daemon.core.mode is Mode.READY, 20.0)
-                dropout.ready_after = (self.clock() - since) if ready else None
-                dropout.reengaged_by_itself = self.steer.enabled_between(since, self.clock()) > 0
-                self.dropouts.append(dropout)
-                self.ticks.arm()
-                if not await self.engage():
-                    self.stuck = f"could not re-engage after a fault not injected: {dropout.faults}"
-                    return
-                continue
             kind = self.rng.choice(SAFETY + TOLERATED)
             self.ticks.arm()
             injected = self.clock()
@@ -557,6 +573,19 @@ def report(soak: Soak, args: argparse.Namespace, wall: float, live: Any) -> dict
     }
 
 
+def telemetry_rows(file: Path) -> int | None:
+    """Rows in the daemon's telemetry file and its rotated backups; None without a file."""
+    files = [file, *sorted(file.parent.glob(file.name + ".[0-9]*"))]
+    files = [f for f in files if f.is_file() and not f.name.endswith(".json")]
+    if not files:
+        return None
+    rows = 0
+    for f in files:
+        with f.open(encoding="utf-8", errors="replace") as handle:
+            rows += max(0, sum(1 for _ in handle) - 1)
+    return rows
+
+
 def print_report(data: dict[str, Any]) -> None:
     print(f"soak: {data['minutes']} min at {data['rate_hz']:g} Hz, seed {data['seed']}")
     print(f"  wall time {data['wall_s']} s; stopped early: {data['stopped_early'] or 'no'}")
@@ -570,6 +599,12 @@ def print_report(data: dict[str, Any]) -> None:
         f"{data['setpoints_expected']} expected, {data['setpoints_rejected_by_ecu']} rejected"
     )
     print(f"  tick log rows written {data['telemetry_rows']} vs ticks {data['ticks_run']}")
+    daemon_rows = data.get("daemon_telemetry_rows")
+    print(
+        "  daemon telemetry rows "
+        + ("(no file written)" if daemon_rows is None else str(daemon_rows))
+        + f" vs ticks {data['ticks_run']}"
+    )
     print(
         f"  safety faults: injected {data['safety_faults_injected']}, detected "
         f"{data['safety_faults_detected']}, within bound {data['safety_faults_within_bound']}, "
@@ -616,8 +651,14 @@ async def main_async(args: argparse.Namespace) -> dict[str, Any]:
         )
     )
     scenario = load_scenario(scenario_file)
+    telemetry = workdir / "telemetry.csv"
     session = LiveSession.create(
-        scenario, scenario.runs[0], workdir, speed=args.speed, control_rate=args.rate
+        scenario,
+        scenario.runs[0],
+        workdir,
+        speed=args.speed,
+        control_rate=args.rate,
+        config_extra=f'[telemetry]\nfile = "{telemetry}"\n',
     )
     soak = Soak(session, rng, workdir)
     duration = args.minutes * 60.0
@@ -637,6 +678,7 @@ async def main_async(args: argparse.Namespace) -> dict[str, Any]:
         soak.close()
     data = report(soak, args, wall, live)
     data["workdir"] = str(workdir)
+    data["daemon_telemetry_rows"] = telemetry_rows(telemetry)
     return data
 
 

@@ -137,6 +137,10 @@ def test_serial_link_removed_and_recreated(tmp_path: FilePath) -> None:
         row = first_disabled(recorder.since(removed))
         period = 1.0 / session.config.control.rate
         bound = last_fix + session.config.supervisor.gnss_max_age + 2 * period + JITTER
+        print(
+            f"observed: serial link removed, disabled {row.t - removed:.3f} s later, "
+            f"{row.t - last_fix:.3f} s after the last fix (bound {bound - last_fix:.3f} s)"
+        )
         assert row.t <= bound
         assert row.t <= removed + settings.path_check_interval + 0.3 + 2 * period + JITTER
         assert Fault.GNSS_STALE in row.faults
@@ -206,6 +210,11 @@ def test_flood_of_10k_unknown_frames_per_second_does_not_starve_the_loop(
         rate = session.config.control.rate
         assert sent[0] >= 0.9 * 10_000 * duration, sent[0]
         # the loop kept its rate and kept steering
+        print(
+            f"observed: flood {sent[0]} frames in {ended - began:.2f} s, {len(rows)} ticks "
+            f"(expected {(ended - began) * rate:.0f}), overruns "
+            f"{session.daemon.stats.overruns - overruns}"
+        )
         assert len(rows) >= 0.95 * (ended - began) * rate, (len(rows), ended - began)
         assert all(r.enabled and r.mode is Mode.ENGAGED for r in rows)
         assert session.daemon.stats.overruns - overruns <= 0.02 * len(rows)
@@ -234,6 +243,7 @@ def test_send_failures_disable_then_ready_never_engaged(tmp_path: FilePath) -> N
         period = 1.0 / session.config.control.rate
         row = first_disabled(recorder.since(failed_from))
         # the first failed send is at the next tick; the tick after it is disabled
+        print(f"observed: ENOBUFS, disabled {row.t - failed_from:.3f} s later")
         assert row.t <= failed_from + 2 * period + JITTER
         assert Fault.CAN_SEND_FAILED in row.faults
         assert session.daemon.stats.sends_failed >= 5
@@ -264,6 +274,7 @@ def test_bus_closed_under_the_daemon_reopens_and_stays_disabled(tmp_path: FilePa
         period = 1.0 / session.config.control.rate
         assert await wait_until(lambda: session.daemon.core.mode is Mode.FAULT, 1.0)
         row = first_disabled(recorder.since(closed))
+        print(f"observed: bus closed, disabled {row.t - closed:.3f} s later, {sorted(row.faults)}")
         assert row.t <= closed + 2 * period + JITTER
         assert row.faults & {Fault.CAN_SEND_FAILED, Fault.ENCODER_STALE}
         assert await wait_until(lambda: session.daemon.can.stats["opens"] >= 2, 3.0)
@@ -296,6 +307,10 @@ def test_encoder_silent_disables_within_the_bound(tmp_path: FilePath) -> None:
         period = 1.0 / session.config.control.rate
         row = first_disabled(recorder.since(cut))
         bound = last + session.config.supervisor.encoder_max_age + 2 * period + JITTER
+        print(
+            f"observed: encoder cut, disabled {row.t - last:.3f} s after its last frame "
+            f"(bound {bound - last:.3f} s)"
+        )
         assert row.t <= bound
         assert Fault.ENCODER_STALE in row.faults
         await asyncio.sleep(0.3)
@@ -315,6 +330,7 @@ def test_operator_override_disables_and_never_reengages(tmp_path: FilePath) -> N
         ecu_period = session.daemon.core.protocol.cycle_time(MessageKind.ECU_STATUS)
         row = first_disabled(recorder.since(grabbed))
         # the next ECU_STATUS (<= one ECU period, 20 Hz here) carries the flag
+        print(f"observed: override, disabled {row.t - grabbed:.3f} s later")
         assert row.t <= grabbed + ecu_period + 2 * period + JITTER + 0.02
         assert Fault.ECU_OVERRIDE in row.faults
         assert row.angle == row.measured

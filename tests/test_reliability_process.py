@@ -276,6 +276,12 @@ def test_sigterm_while_engaged_sends_disabled_frames_before_letting_go() -> None
     sent, frames, code, wheel, eof = asyncio.run(main())
     assert code == 0
     after = [f for f in frames if f[0] >= sent]
+    off = [f for f in after if not f[1]]
+    print(
+        f"observed: SIGTERM, {len(after)} frames after the signal, first disabled "
+        f"{(off[0][0] - sent) if off else float('nan'):.3f} s later, {len(off)} disabled, "
+        f"exit {code}"
+    )
     assert after, "no frame after the signal"
     first_off = next(i for i, f in enumerate(after) if not f[1])
     # at most the tick already under way goes out enabled; then disabled frames only
@@ -355,6 +361,10 @@ def test_control_socket_flood_while_engaged_keeps_the_loop_rate() -> None:
 
     frames, began, ended, replies, status = asyncio.run(main())
     window = [f for f in frames if began <= f[0] <= ended]
+    print(
+        f"observed: socket flood, {replies} error replies, {len(window)} set-points in "
+        f"{ended - began:.2f} s (expected {(ended - began) * 50:.0f})"
+    )
     assert replies > 1000, replies
     assert len(window) >= 0.95 * (ended - began) * 50.0, (len(window), ended - began)
     assert all(enabled for _, enabled, _ in window)
@@ -458,6 +468,7 @@ def test_sigkill_while_saving_never_leaves_a_half_written_state_file() -> None:
         return [await one_round(i) for i in range(rounds)]
 
     results = asyncio.run(main())
+    print(f"observed: kill -9 rounds (acked, in flight, restored): {results}")
     for acked, in_flight, reported in results:
         assert reported in {acked, in_flight}
     assert sum(1 for a, _, _ in results if a is not None) >= rounds - 1
