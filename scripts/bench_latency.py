@@ -76,6 +76,7 @@ START_X = 10.0  # m, O's abscissa at the writer's t = 0
 LATERAL = 0.5  # m, O left of the path: the implement (Ty = -0.5 m) is on it
 ANTENNA = (0.6, 0.0, 1.5)
 FIFO_PRIORITY = 20  # as the commented CPUSchedulingPriority= in systemd/implementd.service
+WRITER_PRIORITY = 30  # the NMEA writer, standing in for the receiver's own hardware clock
 
 
 def load_average() -> str:
@@ -111,8 +112,12 @@ def writer_main(args: argparse.Namespace) -> int:
     from implementd.geodesy import Datum, enu_to_geodetic
     from implementd.nmea import format_gga, format_hdt
 
-    # The receiver is another device: never real-time, whatever the daemon's process is.
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    # The receiver is another device with its own clock: real-time above the daemon, so that
+    # nothing on this machine delays its writes or comes between a write and its stamps.
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(WRITER_PRIORITY))
+    except PermissionError:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     datum = Datum(*DATUM_LLH)
     fd = args.fd
     period = 1.0 / args.gnss_rate
@@ -178,6 +183,7 @@ class FrameGenerator(threading.Thread):
         self.sent = 0
         self.drained = 0
         self.late_max = 0.0
+        self.recording = False  # late_max only counts while set (the measured window)
 
     def run(self) -> None:
         period = 0.01
@@ -210,7 +216,7 @@ class FrameGenerator(threading.Thread):
             delay = deadline - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            else:
+            elif self.recording:
                 self.late_max = max(self.late_max, -delay)
 
     def close(self) -> None:
@@ -226,6 +232,15 @@ def thread_cpu(thread: threading.Thread | None) -> float:
         return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
     except OSError:
         return math.nan
+
+
+def proc_stat() -> tuple[float, float, float]:
+    """(busy, steal, total) clock ticks of all CPUs since boot, from /proc/stat."""
+    with open("/proc/stat", encoding="ascii") as f:
+        fields = [float(v) for v in f.readline().split()[1:9]]
+    idle, iowait, steal = fields[3], fields[4], fields[7]
+    total = sum(fields)
+    return total - idle - iowait - steal, steal, total
 
 
 def process_cpu() -> float:
@@ -376,6 +391,11 @@ async def run_daemon(
     os.symlink(os.ttyname(slave), link)
 
     daemon = Daemon(config)
+    if args.gc_freeze:
+        # What a daemon could do once its configuration, DBC and path are loaded: move every
+        # object alive now out of the collector's reach, so no full collection walks them.
+        gc.collect()
+        gc.freeze()
     arrivals: dict[str, list[tuple[float, float, float, float | None]]] = {"GGA": [], "HDT": []}
     inner = daemon.gnss._on_event  # the bound ControlCore.on_gnss
 
@@ -452,25 +472,7 @@ async def run_daemon(
     generator.start()
     t0 = time.monotonic() + 0.2
     total = args.warmup + args.duration + 1.0
-    writer = subprocess.Popen(
-        [
-            sys.executable,
-            str(FsPath(__file__).resolve()),
-            "--role",
-            "writer",
-            "--fd",
-            str(master),
-            "--t0",
-            repr(t0),
-            "--duration",
-            repr(total),
-            "--gnss-rate",
-            repr(args.gnss_rate),
-        ],
-        pass_fds=(master,),
-        stdout=subprocess.PIPE,
-        stdin=subprocess.DEVNULL,
-    )
+    writer = spawn_writer(master, t0, total, args.gnss_rate)
     os.close(master)
     try:
         engaged = False
@@ -493,14 +495,16 @@ async def run_daemon(
         window["gen0"] = thread_cpu(generator)
         window["main0"] = thread_cpu(main_thread)
         window["notifier0"] = thread_cpu(notifier_thread)
-        recording = True
+        window["busy0"], window["steal0"], window["total0"] = proc_stat()
+        recording = generator.recording = True
         await asyncio.sleep(args.duration)
-        recording = False
+        recording = generator.recording = False
         window["wall1"] = time.monotonic()
         window["proc1"] = process_cpu()
         window["gen1"] = thread_cpu(generator)
         window["main1"] = thread_cpu(main_thread)
         window["notifier1"] = thread_cpu(notifier_thread)
+        window["busy1"], window["steal1"], window["total1"] = proc_stat()
         result.overruns = daemon.stats.overruns - overruns0
         result.rss_peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         result.nmea_rejected = {
@@ -513,6 +517,8 @@ async def run_daemon(
         generator.close()
         out, _ = await loop.run_in_executor(None, writer.communicate)
         gc.callbacks.remove(on_gc)
+        if args.gc_freeze:
+            gc.unfreeze()
         os.close(slave)
         with contextlib.suppress(FileNotFoundError):
             link.unlink()
@@ -529,6 +535,15 @@ async def run_daemon(
         "main": 100.0 * (window["main1"] - window["main0"]) / wall,
         "notifier": 100.0 * (window["notifier1"] - window["notifier0"]) / wall,
     }
+    # The whole machine over the window, in % of all its CPUs: how loaded it was.
+    ticks = window["total1"] - window["total0"]
+    result.cpu["machine_busy"] = 100.0 * (window["busy1"] - window["busy0"]) / ticks
+    result.cpu["machine_steal"] = 100.0 * (window["steal1"] - window["steal0"]) / ticks
+    if args.keep is not None:
+        args.keep.mkdir(parents=True, exist_ok=True)
+        (args.keep / f"daemon-{rate:g}hz-{selector}-{sched}.log").write_bytes(
+            (workdir / "daemon.log").read_bytes()
+        )
 
     # Match the writer's stamps with the daemon's arrivals.
     stamps = json.loads(out)
@@ -540,7 +555,7 @@ async def run_daemon(
     gga_written = {utc: (t, after) for kind, utc, t, after in stamps if kind == "GGA"}
     hdt_written = [(t, after) for kind, _, t, after in stamps if kind == "HDT"]
     decode: dict[str, dict[str, list[float]]] = {
-        kind: {"read": [], "entered": [], "available": []} for kind in ("GGA", "HDT")
+        kind: {"read": [], "entered": [], "available": [], "daemon": []} for kind in ("GGA", "HDT")
     }
     matched: dict[str, list[tuple[tuple[float, float, float], tuple[float, float]]]] = {
         "GGA": [],
@@ -564,6 +579,7 @@ async def run_daemon(
             decode[kind]["read"].append(received - before)
             decode[kind]["entered"].append(entered - before)
             decode[kind]["available"].append(done - before)
+            decode[kind]["daemon"].append(done - received)
             if received < after:
                 preempted[kind] += 1
     in_window = {
@@ -578,6 +594,133 @@ async def run_daemon(
     return result
 
 
+def spawn_writer(master: int, t0: float, duration: float, rate: float) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            str(FsPath(__file__).resolve()),
+            "--role",
+            "writer",
+            "--fd",
+            str(master),
+            "--t0",
+            repr(t0),
+            "--duration",
+            repr(duration),
+            "--gnss-rate",
+            repr(rate),
+        ],
+        pass_fds=(master,),
+        stdout=subprocess.PIPE,
+        stdin=subprocess.DEVNULL,
+    )
+
+
+async def run_baseline(
+    args: argparse.Namespace, rate: float, selector: str, sched: str
+) -> RunResult:
+    """No daemon: the same deadline loop doing nothing, and a bare reader of the same pty.
+
+    What the platform (kernel, event loop, Python) gives under the same load, scheduling and
+    selector: the floor under the daemon's own figures.
+    """
+    result = RunResult(rate, selector, args.load, load_average(), "", sched=sched)
+    loop = asyncio.get_running_loop()
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(slave, False)
+    reads: list[tuple[float, int]] = []  # (monotonic after os.read, sentences completed)
+
+    def on_readable() -> None:
+        try:
+            data = os.read(slave, 4096)
+        except BlockingIOError:
+            return
+        reads.append((time.monotonic(), data.count(b"\n")))
+
+    loop.add_reader(slave, on_readable)
+    t0 = time.monotonic() + 0.2
+    writer = spawn_writer(master, t0, args.warmup + args.duration + 1.0, args.gnss_rate)
+    os.close(master)
+    recording = False
+
+    async def ticks() -> None:
+        period = 1.0 / rate
+        start = loop.time()
+        index = 0
+        while True:
+            index += 1
+            deadline = start + index * period
+            delay = deadline - loop.time()
+            if delay > 0.0:
+                await asyncio.sleep(delay)
+            lateness = loop.time() - deadline
+            if lateness > period:
+                skipped = math.floor(lateness / period)
+                result.overruns += skipped if recording else 0
+                index += skipped
+            if recording:
+                result.lateness.append(max(0.0, lateness))
+
+    task = asyncio.create_task(ticks())
+    try:
+        await asyncio.sleep(max(0.0, t0 + args.warmup - time.monotonic()))
+        w0 = time.monotonic()
+        busy0 = proc_stat()
+        recording = True
+        await asyncio.sleep(args.duration)
+        recording = False
+        w1 = time.monotonic()
+        busy1 = proc_stat()
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        out, _ = await loop.run_in_executor(None, writer.communicate)
+        loop.remove_reader(slave)
+        os.close(slave)
+    result.window = w1 - w0
+    result.load_end = load_average()
+    ticks_total = busy1[2] - busy0[2]
+    result.cpu = {
+        "machine_busy": 100.0 * (busy1[0] - busy0[0]) / ticks_total,
+        "machine_steal": 100.0 * (busy1[1] - busy0[1]) / ticks_total,
+    }
+    # The k-th completed line read is the k-th sentence written (GGA, HDT, GGA, ...).
+    arrivals = [t for t, n in reads for _ in range(n)]
+    stamps = json.loads(out)
+    decode: dict[str, dict[str, list[float]]] = {"GGA": {"read": []}, "HDT": {"read": []}}
+    for (kind, _, before, _), received in zip(stamps, arrivals, strict=False):
+        if w0 <= before <= w1:
+            decode[kind]["read"].append(received - before)
+    result.decode = decode
+    return result
+
+
+def print_baseline(r: RunResult, args: argparse.Namespace) -> None:
+    print()
+    print(
+        f"== baseline, no daemon: a bare deadline loop at {r.rate:g} Hz and a bare reader of the "
+        f"pty, selector {r.selector}, scheduling {r.sched}, load {r.load}: {r.window:.1f} s; "
+        f"load average {r.load_start} -> {r.load_end}"
+    )
+    print(f"   {'measure (ms)':<44} {'n':>6} {'p50':>7} {'p99':>7} {'p99.9':>7} {'max':>7}")
+    rows = [("bare loop lateness: start - deadline", percentiles(r.lateness))]
+    rows += [
+        (f"bare {kind}: write -> os.read returned", percentiles(r.decode[kind]["read"]))
+        for kind in ("GGA", "HDT")
+    ]
+    for name, p in rows:
+        print(
+            f"   {name:<44} {p['n']:>6} {p['p50']:>7.3f} {p['p99']:>7.3f} {p['p999']:>7.3f}"
+            f" {p['max']:>7.3f}"
+        )
+    print(
+        f"   machine over the window: {r.cpu['machine_busy']:.0f}% of all {os.cpu_count()} CPUs "
+        f"busy, {r.cpu['machine_steal']:.1f}% stolen by the hypervisor"
+    )
+
+
 def set_scheduling(sched: str) -> None:
     """This thread's policy; threads started afterwards (Notifier, generator) inherit it."""
     if sched == "fifo":
@@ -586,17 +729,23 @@ def set_scheduling(sched: str) -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
-def run_once(args: argparse.Namespace, rate: float, selector: str, sched: str) -> RunResult:
+def loop_factory(selector: str) -> Any:
+    if selector == "select":
+        return lambda: asyncio.SelectorEventLoop(selectors.SelectSelector())
+    return asyncio.new_event_loop
+
+
+def run_once(
+    args: argparse.Namespace, rate: float, selector: str, sched: str, *, baseline: bool = False
+) -> RunResult:
     set_scheduling(sched)
     with tempfile.TemporaryDirectory(prefix="bench-latency-") as tmp:
         workdir = FsPath(tmp)
         handle = configure_logging(workdir / "daemon.log")
         try:
-            if selector == "select":
-                factory = lambda: asyncio.SelectorEventLoop(selectors.SelectSelector())  # noqa: E731
-            else:
-                factory = asyncio.new_event_loop
-            with asyncio.Runner(loop_factory=factory) as runner:
+            with asyncio.Runner(loop_factory=loop_factory(selector)) as runner:
+                if baseline:
+                    return runner.run(run_baseline(args, rate, selector, sched))
                 return runner.run(run_daemon(args, rate, selector, sched, workdir))
         finally:
             handle.close()
@@ -616,8 +765,9 @@ def print_result(r: RunResult, args: argparse.Namespace) -> None:
     print()
     print(
         f"== control {r.rate:g} Hz, GNSS {args.gnss_rate:g} Hz, selector {r.selector}, "
-        f"scheduling {r.sched}, load {r.load}: {r.window:.1f} s, {ticks} ticks "
-        f"({engaged} engaged), {r.overruns} overruns; load average {r.load_start} -> {r.load_end}"
+        f"scheduling {r.sched}{', gc frozen' if args.gc_freeze else ''}, load {r.load}: "
+        f"{r.window:.1f} s, {ticks} ticks ({engaged} engaged), {r.overruns} overruns; "
+        f"load average {r.load_start} -> {r.load_end}"
     )
     print(f"   {'measure (ms)':<44} {'n':>6} {'p50':>7} {'p99':>7} {'p99.9':>7} {'max':>7}  target")
     late = percentiles(r.lateness)
@@ -645,6 +795,7 @@ def print_result(r: RunResult, args: argparse.Namespace) -> None:
                 avail,
                 f"p99 < 1: {verdict(avail['p99'] < 1.0)}",
             ),
+            (f"  {kind}: the daemon's share, os.read -> available", percentiles(d["daemon"]), ""),
         ]
     for name, p, target in rows:
         print(
@@ -657,6 +808,11 @@ def print_result(r: RunResult, args: argparse.Namespace) -> None:
         f"(process {cpu['process']:.2f} - generator thread {cpu['generator']:.2f}; "
         f"event-loop thread {cpu['main']:.2f}, CAN Notifier thread {cpu['notifier']:.2f})"
         f"  target < 10: {verdict(cpu['daemon'] < 10.0)}"
+    )
+    print(
+        f"   machine over the window: {cpu['machine_busy']:.0f}% of all {os.cpu_count()} CPUs "
+        f"busy (this benchmark, its load process and anything else), "
+        f"{cpu['machine_steal']:.1f}% stolen by the hypervisor"
     )
     print(
         f"   peak RSS {r.rss_peak_mb:.1f} MB (when engaged {r.rss_start_mb:.1f} MB)"
@@ -705,6 +861,17 @@ def main() -> int:
     parser.add_argument("--gnss-rate", type=float, default=20.0)
     parser.add_argument("--load", choices=("sim", "none"), default="sim")
     parser.add_argument("--json", type=FsPath, help="also write the raw results here")
+    parser.add_argument(
+        "--gc-freeze",
+        action="store_true",
+        help="gc.collect(); gc.freeze() once the daemon is built (a proposed change)",
+    )
+    parser.add_argument(
+        "--baseline",
+        action="store_true",
+        help="also run, per configuration, a bare deadline loop and pty reader without daemon",
+    )
+    parser.add_argument("--keep", type=FsPath, help="copy each run's daemon log to this directory")
     # writer role
     parser.add_argument("--fd", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--t0", type=float, help=argparse.SUPPRESS)
@@ -726,6 +893,8 @@ def main() -> int:
         for sched in scheds:
             for rate in args.rates:
                 for selector in selectors_:
+                    if args.baseline:
+                        print_baseline(run_once(args, rate, selector, sched, baseline=True), args)
                     r = run_once(args, rate, selector, sched)
                     print_result(r, args)
                     results.append(r)
