@@ -294,7 +294,10 @@ class TelemetryWriter:
             self._wake.set()
 
     async def run(self) -> None:
-        """Flush every ``flush_interval`` until cancelled; then flush what is left and close."""
+        """Flush every ``flush_interval`` until cancelled; then flush what is left and close.
+
+        (A task cancelled before it ever ran cannot do that: await :meth:`close` then.)
+        """
         try:
             while True:
                 with contextlib.suppress(TimeoutError):
@@ -314,7 +317,9 @@ class TelemetryWriter:
         if not lines and self._started:
             return
         errors = self._write_errors
-        await loop.run_in_executor(self._worker(), self._write_batch, lines)
+        # Shielded: cancelling this await (run() being cancelled) must not cancel a batch still
+        # queued behind another in the worker, or its lines would be neither written nor lost.
+        await asyncio.shield(loop.run_in_executor(self._worker(), self._write_batch, lines))
         self._log_errors(errors)
 
     async def close(self) -> None:
