@@ -325,6 +325,22 @@ def build_parser() -> argparse.ArgumentParser:
     ctl_cli.add_arguments(ctl)
     ctl.set_defaults(handler=ctl_cli.run)
 
+    from implementd.io import record as record_cli
+
+    record = sub.add_parser(
+        "record", help="record the driven path as a path CSV (teach and repeat)"
+    )
+    record_cli.add_arguments(record)
+    record.set_defaults(handler=record_cli.run)
+
+    from implementd import check_config
+
+    check = sub.add_parser(
+        "check-config", help="validate a daemon configuration without starting it"
+    )
+    check_config.add_arguments(check)
+    check.set_defaults(handler=check_config.run)
+
     run = sub.add_parser("run", help="run the steering daemon")
     run.add_argument("--config", required=True, help="daemon configuration TOML")
     run.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))

@@ -38,6 +38,7 @@ from implementd.io.can_io import CanLink, CanSettings
 from implementd.io.control_server import ControlServer, ControlServerSettings
 from implementd.io.sd_notify import SdNotifier
 from implementd.io.serial_gnss import GnssSerialSource, SerialSettings
+from implementd.io.telemetry_writer import TelemetryTap, TelemetryWriter
 from implementd.nmea import NmeaReceiver
 from implementd.path import Path, load_path
 from implementd.presets import load_presets
@@ -162,6 +163,25 @@ class Daemon:
         self._tasks: list[asyncio.Task[None]] = []
         self._ready_callbacks: list[Callable[[], None]] = []
         self._tick_callbacks: list[Callable[[TickOutput], None]] = []
+        # Telemetry at the control rate (the daemon's estimates), flushed off the loop.
+        self.telemetry: TelemetryWriter | None = None
+        if config.telemetry.file is not None:
+            implement = self.core.settings.implement  # after restore(): what runs at start
+            self.telemetry = TelemetryWriter(
+                config.telemetry.file,
+                max_bytes=config.telemetry.max_bytes,
+                backups=config.telemetry.backups,
+                clock=clock,
+                logger=self.log,
+                meta={
+                    "label": f"daemon {self.core.settings.law.value}",
+                    "law": self.core.settings.law.value,
+                    "implement": implement.name,
+                    "ts": implement.ts,
+                    "ty": implement.ty,
+                },
+            )
+            self.on_tick(TelemetryTap(self.telemetry, self.core.estimator.predict))
 
     # -- public -------------------------------------------------------------------------------
 
@@ -212,6 +232,9 @@ class Daemon:
             asyncio.create_task(self._summary_loop(), name="summary"),
             asyncio.create_task(self._can_recovery_loop(), name="can-recovery"),
         ]
+        if self.telemetry is not None:
+            # Cancelled by _shutdown() after the let-go frames: it then writes what is queued.
+            self._tasks.append(asyncio.create_task(self.telemetry.run(), name="telemetry"))
         self.log.info(
             "daemon_started",
             rate_hz=self.config.control.rate,
