@@ -423,7 +423,12 @@ class Soak:
         dropout.note = f"max lateness so far {self.daemon.stats.max_lateness * 1e3:.0f} ms"
         ready = await wait_for(lambda: self.daemon.core.mode is Mode.READY, 20.0)
         dropout.ready_after = (self.clock() - since) if ready else None
-        dropout.reengaged_by_itself = self.steer.enabled_between(since, self.clock()) > 0
+        # ECU-side stamps lag the daemon's ticks by as much as the stall that caused the
+        # drop-out: start from the first disabled frame *on the bus* at or after it.
+        first = self.steer.first_disabled_after(since)
+        dropout.reengaged_by_itself = (
+            first is not None and self.steer.enabled_between(first, self.clock()) > 0
+        )
         self.dropouts.append(dropout)
         self.ticks.arm()
         if not await self.engage():

@@ -297,8 +297,11 @@ def _check_tick(world: World, engaged_ever: bool) -> None:
         assert not decision.faults
         assert decision.command in (CommandKind.LAW, CommandKind.HOLD)
     else:
+        # the measured angle; once the encoder is stale, the last one it reported
         measured = out.measured_angle
-        assert out.angle == (measured if measured is not None else 0.0)
+        last = world.core._steering
+        fallback = last.angle if last is not None else 0.0
+        assert out.angle == (measured if measured is not None else fallback)
     command = world.decoded(out)
     assert command.enable == out.enabled
 
