@@ -1,0 +1,822 @@
+"""The daemon and the simulator as separate processes on a real SocketCAN interface (vcan0).
+
+The deployment topology: ``implementd run`` (``[can] interface = "socketcan"``, ``channel =
+"vcan0"``) and ``implementd sim SCENARIO --live`` are two processes, started once for the whole
+module; NMEA goes over the simulator's pseudo-terminal, CAN over vcan0. This test process is a
+third party on the bus: can-utils ``candump`` records what the two send and the frames are
+decoded here with the project's DBC; ``cansend`` and ``canplayer`` inject broken frames; the
+daemon is driven and observed over its control socket (a tiny JSON client below) and through
+its JSON log (the ``summary`` line carries the receiver's rejection counts, which the status
+reply does not).
+
+Rates suit the emulated guest, which is about 13x slower than the host: control at 20 Hz (the
+simulated ECU drops a set-point older than 0.1 s), GNSS at 5 Hz, walking pace on a long
+straight, and staleness thresholds of about a second.
+
+What the kernel does with the daemon's socket
+---------------------------------------------
+The daemon installs the DBC's receive IDs (0x110, 0x120, 0x130, standard frames only) as
+``CAN_RAW_FILTER`` kernel filters, and keeps ``CAN_RAW_ERR_FILTER`` at all error classes. So
+foreign IDs (unknown, the daemon's own, extended) never reach the process: its ``unknown_id`` /
+``own_id`` / ``extended_id`` counters stay at zero while candump, on the same bus, records
+those frames. Frames with a *known* ID do reach it, and a wrong DLC, a repeated or stale
+rolling counter or an out-of-range value is counted under its reason and ignored. Error frames
+(which vcan never generates, but a raw socket may send: ``cansend vcan0 20000040#...`` sets
+CAN_ERR_FLAG) pass the error filter and drive bus-health monitoring.
+
+Counters and the live stream
+----------------------------
+The simulator keeps sending every ID the daemon receives, so an injected frame's counter
+races the real sender's. For the counter and range cases the simulator is frozen (SIGSTOP)
+for a fraction of a second: candump then shows its last counter p exactly, and one
+``canplayer`` run replays a sequence whose outcome does not depend on timing: p+1 (accepted:
+in sequence, or resynchronised after the pause), p+1 again (repeated), p-3 (stale), p+2 with an
+out-of-range value, then valid frames up to p, so the simulator's next frame, p+1, is in
+sequence again. The pause is far below the daemon's staleness thresholds, so it stays engaged.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import math
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cantools
+import pytest
+
+from implementd.canproto import (
+    CanProtocol,
+    CanReceiver,
+    ControllerMode,
+    ControllerStatus,
+    FaultCode,
+    LawCode,
+    MessageKind,
+    Node,
+    SetpointCommand,
+    load_protocol,
+)
+from implementd.sim.demo import DEFAULT_DATUM, write_daemon_config, write_path_csv
+from implementd.sim.scenario import load_scenario
+
+from .conftest import ENV_VAR, WAIT, Candump, CandumpFrame, VcanLink, _problem
+
+REPO = Path(__file__).resolve().parents[2]
+DBC = REPO / "dbc" / "implementd.dbc"
+SPEED = 0.5  # m/s
+CONTROL_RATE = 20.0  # Hz
+MAX_STEERING_DEG = 30.0
+# Each new Python process imports implementd (numpy, scipy, cantools...) over 9p in the guest:
+# 10-60 s each, more on a loaded machine. Both start at once.
+STARTUP = 240.0
+# Longest the simulator may be frozen for the counter injections; the daemon's thresholds
+# (encoder, speed, heading: 1.0 s; GNSS: epoch + 1.0 s; ECU 1.5 s) are well above it.
+MAX_PAUSE = 0.7
+
+StartCandump = Callable[..., Candump]
+
+SCENARIO = """\
+name = "vcan-straight"
+description = "one long straight at walking pace, for the daemon on vcan0"
+
+[path]
+spacing = 0.1
+smoothing_length = 2.0
+
+[[path.segments]]
+name = "L1"
+kind = "straight"
+length = 300.0
+
+[vehicle]
+wheelbase = 1.2
+max_steering_deg = 30.0
+max_steering_rate_deg_s = 60.0
+steering_time_constant = 0.1
+steering_dead_time = 0.04
+antenna = [0.6, 0.0, 1.5]
+
+[sensors]
+gnss_rate = 5.0
+position_noise = 0.015
+heading_noise_deg = 0.1
+encoder_noise_deg = 0.05
+seed = 7
+
+[control]
+rate = 20.0
+speed = 0.5
+k_y = 0.21
+k_theta = 0.63
+
+[start]
+s = 4.0
+tool_offset = 0.0
+
+[implement]
+ts = -2.5
+ty = -0.5
+name = "rear-weeder"
+
+[[runs]]
+law = "backstepping"
+"""
+
+# Keys write_daemon_config does not set (appended to its [supervisor] table), then a table of
+# our own. Its own encoder/speed ages and [can] are adjusted in _daemon_config.
+CONFIG_EXTRA = """\
+ecu_max_age = 1.5
+gnss_late = 1.0
+heading_max_age = 1.0
+fault_hold = 0.5
+
+[logging]
+summary_interval = 0.5
+"""
+
+
+# -- processes and their logs --------------------------------------------------------------------
+
+
+class JsonLog:
+    """A child's output file, read as it grows: JSON log lines become events, the rest is text."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._offset = 0
+        self._partial = b""
+        self._events: list[dict[str, Any]] = []
+
+    def events(self) -> list[dict[str, Any]]:
+        with self.path.open("rb") as f:
+            f.seek(self._offset)
+            data = f.read()
+        self._offset += len(data)
+        *lines, self._partial = (self._partial + data).split(b"\n")
+        for line in lines:
+            with contextlib.suppress(ValueError):
+                event = json.loads(line)
+                if isinstance(event, dict) and "event" in event:
+                    self._events.append(event)
+        return self._events
+
+    def mark(self) -> int:
+        return len(self.events())
+
+    def since(self, mark: int, name: str | None = None) -> list[dict[str, Any]]:
+        return [e for e in self.events()[mark:] if name is None or e["event"] == name]
+
+    def tail(self, n: int = 40) -> str:
+        lines = self.path.read_text(errors="replace").splitlines()
+        return "\n".join(lines[-n:])
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen[bytes]
+    log: JsonLog
+
+    @classmethod
+    def spawn(cls, name: str, argv: list[str], log_file: Path) -> Child:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env.pop("JOURNAL_STREAM", None)
+        with log_file.open("wb") as out:
+            proc = subprocess.Popen(
+                argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=env
+            )
+        return cls(name, proc, JsonLog(log_file))
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> int:
+        if self.alive():
+            self.proc.send_signal(signal.SIGCONT)  # in case a test left it frozen
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=WAIT)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+def control(socket_path: Path, request: Mapping[str, object], timeout: float = 10.0) -> Any:
+    """One request on the daemon's control socket (newline-delimited JSON), its reply."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(timeout)
+        s.connect(str(socket_path))
+        s.sendall(json.dumps(request).encode() + b"\n")
+        reply = b""
+        while not reply.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                raise ConnectionError(f"control socket closed after {reply!r}")
+            reply += chunk
+    return json.loads(reply)
+
+
+def _fault_names(status: Mapping[str, Any]) -> set[str]:
+    return {f["name"] for f in status["faults"]}
+
+
+@dataclass
+class Rig:
+    daemon: Child
+    sim: Child
+    socket_path: Path
+    workdir: Path
+    channel: str
+    protocol: CanProtocol
+    dbc: Any  # cantools Database: raw signal values, also ones outside the DBC's ranges
+    statuses: list[dict[str, Any]] = field(default_factory=list)
+
+    def frame_id(self, kind: MessageKind) -> int:
+        return self.protocol.frame_id(kind)
+
+    def _check_alive(self) -> None:
+        for child in (self.daemon, self.sim):
+            if not child.alive():
+                pytest.fail(
+                    f"{child.name} exited with {child.proc.returncode}:\n{child.log.tail()}",
+                    pytrace=False,
+                )
+
+    def status(self) -> dict[str, Any]:
+        reply = control(self.socket_path, {"cmd": "status"})
+        assert reply["ok"], reply
+        self.statuses.append(reply)
+        return dict(reply)
+
+    def wait_status(
+        self, predicate: Callable[[dict[str, Any]], bool], what: str, timeout: float = WAIT
+    ) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        last: object = None
+        while time.monotonic() < deadline:
+            self._check_alive()
+            try:
+                status = self.status()
+            except (OSError, ValueError) as err:  # socket not there yet, daemon starting
+                last = err
+            else:
+                if predicate(status):
+                    return status
+                last = {k: status[k] for k in ("mode", "faults", "tick_age")}
+            time.sleep(0.05)
+        raise AssertionError(
+            f"no status with {what} in {timeout} s; last: {last}\n"
+            f"daemon log:\n{self.daemon.log.tail()}"
+        )
+
+    def wait_mode(self, *modes: str, timeout: float = WAIT) -> dict[str, Any]:
+        return self.wait_status(lambda s: s["mode"] in modes, f"mode in {modes}", timeout)
+
+    def engage(self) -> dict[str, Any]:
+        """From whatever mode: wait for READY, engage, wait for ENGAGED."""
+        self.wait_mode("ready", "engaged")
+        reply = control(self.socket_path, {"cmd": "engage"})
+        if not reply["ok"]:  # already engaged is refused too; anything else is a failure
+            assert self.status()["mode"] == "engaged", reply
+        return self.wait_mode("engaged")
+
+    def wait_event(
+        self,
+        log: JsonLog,
+        predicate: Callable[[dict[str, Any]], bool],
+        what: str,
+        *,
+        after: int = 0,
+        timeout: float = WAIT,
+    ) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        while True:
+            for event in log.events()[after:]:
+                if predicate(event):
+                    return event
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no log event {what} in {timeout} s:\n{log.tail()}")
+            self._check_alive()
+            time.sleep(0.05)
+
+    def rejections(
+        self, *, after: int, until: Callable[[Mapping[str, int]], bool] = lambda _: True
+    ) -> dict[str, int]:
+        """``can_rejected`` (per reason, cumulative) of the first summary after ``after``
+        satisfying ``until``."""
+        event = self.wait_event(
+            self.daemon.log,
+            lambda e: e["event"] == "summary" and until(e["can_rejected"]),
+            "summary with the expected rejections",
+            after=after,
+        )
+        return dict(event["can_rejected"])
+
+    def cansend(self, frame: str) -> None:
+        subprocess.run(["cansend", self.channel, frame], check=True, timeout=WAIT)
+
+
+def _daemon_config(rig_dir: Path, scenario_file: Path, socket_path: Path, channel: str) -> Path:
+    scenario = load_scenario(scenario_file)
+    run = scenario.runs[0]
+    path_file = rig_dir / "path.csv"
+    write_path_csv(scenario.path, path_file, scenario.path.datum or DEFAULT_DATUM)
+    config = rig_dir / "implementd.toml"
+    write_daemon_config(
+        config,
+        serial_link=rig_dir / "gnss-tty",
+        can_interface="socketcan",
+        can_channel=channel,
+        path_file=path_file,
+        scenario=scenario,
+        run=run,
+        control_rate=CONTROL_RATE,
+        control_socket=socket_path,
+        extra=CONFIG_EXTRA,
+    )
+    text = config.read_text()
+    # write_daemon_config tunes these for one shared process; two processes on a slow guest
+    # get more headroom, and so does the CAN link's missing-frames watchdog.
+    for key in ("encoder_max_age", "speed_max_age"):
+        text, n = re.subn(rf"(?m)^{key} = .*$", f"{key} = 1.0", text)
+        assert n == 1, key
+    text, n = re.subn(r"(?m)^\[can\]$", "[can]\nmissing_frames_timeout = 1.0", text)
+    assert n == 1
+    config.write_text(text)
+    return config
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
+    # The conftest fixtures are per test; this one starts two processes once per module, so it
+    # repeats vcan_link's opt-in and checks itself.
+    channel = os.environ.get(ENV_VAR, "").strip()
+    if not channel:
+        pytest.skip(f"needs a SocketCAN interface: run scripts/vcan-suite (or set {ENV_VAR})")
+    problem = _problem(channel)
+    if problem is not None:
+        pytest.fail(f"{ENV_VAR}={channel} but {problem}", pytrace=False)
+    link = VcanLink(channel)
+    if not link.is_up():
+        link.set_up()
+
+    workdir = tmp_path_factory.mktemp("vcan-daemon")
+    # AF_UNIX paths are limited to 107 bytes; pytest's tmp_path may be longer
+    socket_dir = Path(tempfile.mkdtemp(prefix="impd-v-"))
+    socket_path = socket_dir / "ctl.sock"
+    scenario_file = workdir / "vcan-straight.toml"
+    scenario_file.write_text(SCENARIO)
+    config = _daemon_config(workdir, scenario_file, socket_path, channel)
+    python = sys.executable
+    # both at once: each takes long to start in the guest; the daemon retries the serial port
+    # until the simulator has created it
+    sim = Child.spawn(
+        "simulator",
+        [
+            python,
+            "-m",
+            "implementd.cli",
+            "sim",
+            str(scenario_file),
+            "--live",
+            "--serial-link",
+            str(workdir / "gnss-tty"),
+            "--can-interface",
+            "socketcan",
+            "--can-channel",
+            channel,
+            "--speed",
+            str(SPEED),
+        ],
+        workdir / "sim.log",
+    )
+    daemon = Child.spawn(
+        "daemon",
+        [python, "-m", "implementd.cli", "run", "--config", str(config), "--json-logs"],
+        workdir / "daemon.log",
+    )
+    rig = Rig(
+        daemon=daemon,
+        sim=sim,
+        socket_path=socket_path,
+        workdir=workdir,
+        channel=channel,
+        protocol=load_protocol(DBC),
+        dbc=cantools.database.load_file(str(DBC)),
+    )
+    try:
+        t0 = time.monotonic()
+        rig.wait_mode("ready", timeout=STARTUP)
+        print(
+            f"\nvcan daemon rig: READY {time.monotonic() - t0:.1f} s after both processes started"
+        )
+        yield rig
+    finally:
+        rc_daemon = daemon.stop()
+        sim.stop()
+        print(f"\nvcan daemon rig: daemon exit status {rc_daemon}; logs in {workdir}")
+        _print_load(rig)
+        with contextlib.suppress(OSError):
+            socket_path.unlink()
+        with contextlib.suppress(OSError):
+            socket_dir.rmdir()
+
+
+def _print_load(rig: Rig) -> None:
+    """How the two processes kept up (for tuning rates to the guest)."""
+    with contextlib.suppress(OSError, KeyError, IndexError):
+        stats = [e for e in rig.daemon.log.events() if e["event"] in ("summary", "daemon_stopped")]
+        last = stats[-1]
+        print(
+            f"  daemon: {last['ticks']} ticks, {last['overruns']} overruns, lateness p50 "
+            f"{last['lateness_p50_ms']} ms, p99 {last['lateness_p99_ms']} ms, max "
+            f"{last['lateness_max_ms']} ms, work p99 {last['work_p99_ms']} ms"
+        )
+        stalls = [e["seconds"] for e in rig.sim.log.events() if e["event"] == "live.stalled"]
+        flips = [e for e in rig.sim.log.events() if e["event"] == "live.ecu"]
+        print(
+            f"  simulator: {len(stalls)} stalls > 0.25 s (longest {max(stalls, default=0.0)} s), "
+            f"{len(flips)} ECU engage/release changes"
+        )
+
+
+# -- decoding captures ---------------------------------------------------------------------------
+
+
+def _raw(rig: Rig, frame: CandumpFrame) -> dict[str, int]:
+    """Raw signal values of a captured frame (no scaling, no range check)."""
+    values = rig.dbc.decode_message(
+        frame.arbitration_id, frame.data, decode_choices=False, scaling=False
+    )
+    return {str(k): int(v) for k, v in values.items()}
+
+
+def _wait_count(
+    dump: Candump, predicate: Callable[[CandumpFrame], bool], n: int, timeout: float = WAIT
+) -> list[CandumpFrame]:
+    """Wait until ``n`` captured frames satisfy ``predicate``; return them all."""
+    seen: list[CandumpFrame] = []
+
+    def count(frame: CandumpFrame) -> bool:
+        if predicate(frame):
+            seen.append(frame)
+        return len(seen) >= n
+
+    dump.wait_for(count, timeout)
+    return seen
+
+
+def _of(rig: Rig, kind: MessageKind) -> Callable[[CandumpFrame], bool]:
+    frame_id = rig.frame_id(kind)
+    return lambda f: not f.is_extended_id and f.arbitration_id == frame_id
+
+
+def _in_sequence(counters: list[int]) -> bool:
+    return all((b - a) % 16 == 1 for a, b in itertools.pairwise(counters))
+
+
+def _setpoints(rig: Rig, frames: list[CandumpFrame]) -> list[SetpointCommand]:
+    """STEER_CMD frames as the vehicle ECU decodes them; every one must pass (CRC, counter)."""
+    ecu = CanReceiver(rig.protocol, node=Node.VEHICLE_ECU)
+    commands = []
+    for frame in frames:
+        verdict = ecu.classify(frame.to_message(), frame.timestamp)
+        assert verdict.reason is None, (verdict.reason, frame.line)
+        assert isinstance(verdict.reading, SetpointCommand)
+        commands.append(verdict.reading)
+    return commands
+
+
+# -- the tests -----------------------------------------------------------------------------------
+
+
+def test_engaged_setpoints_on_the_bus_decode_with_the_dbc(rig: Rig, candump: StartCandump) -> None:
+    dump = candump()
+    rig.engage()
+    steer = _of(rig, MessageKind.STEER_CMD)
+    frames = _wait_count(dump, lambda f: steer(f) and f.data[2] & 1 == 1, 40)
+    steer_frames = [f for f in dump.frames() if steer(f)]
+    commands = _setpoints(rig, steer_frames)
+    # one counter step per frame: the capture has every frame the daemon sent
+    assert _in_sequence([c.counter for c in commands])
+    enables = [c.enable for c in commands]
+    first_enabled = enables.index(True)
+    assert all(enables[first_enabled:]), "a disabled set-point while engaged"
+    assert len(frames) >= 40
+    for command in commands[first_enabled:]:
+        assert math.isfinite(command.angle)
+        assert abs(math.degrees(command.angle)) <= MAX_STEERING_DEG + 1e-9
+    # about 20 Hz (the kernel's receive timestamps; a generous band for the emulated guest)
+    span = steer_frames[-1].timestamp - steer_frames[first_enabled].timestamp
+    rate = (len(steer_frames) - 1 - first_enabled) / span
+    assert 5.0 < rate < 1.5 * CONTROL_RATE, rate
+
+    # CTRL_STATUS says the same as the control socket: engaged, backstepping, the rear weeder
+    vehicle = CanReceiver(rig.protocol, node=Node.VEHICLE_ECU)
+    captured = dump.frames()
+    engaged_at = captured.index(steer_frames[first_enabled])
+    reports = [f for f in captured[engaged_at:] if _of(rig, MessageKind.CTRL_STATUS)(f)]
+    assert reports, "no CTRL_STATUS since the first enabled set-point"
+    for report in reports:
+        reading = vehicle.classify(report.to_message(), report.timestamp).reading
+        assert isinstance(reading, ControllerStatus), report.line
+        assert reading.mode is ControllerMode.ENGAGED
+        assert reading.law is LawCode.BACKSTEPPING
+        assert reading.fault is FaultCode.NONE
+        assert math.isclose(reading.ts, -2.5, abs_tol=0.005)
+        assert math.isclose(reading.ty, -0.5, abs_tol=0.005)
+
+    # the simulator's frames, decoded as the daemon decodes them: all valid, counters in sequence
+    daemon_side = CanReceiver(rig.protocol, node=Node.IMPLEMENTD)
+    for kind in (
+        MessageKind.STEER_ANGLE_SENSOR,
+        MessageKind.VEHICLE_SPEED,
+        MessageKind.ECU_STATUS,
+    ):
+        sent = [f for f in dump.frames() if _of(rig, kind)(f)]
+        assert len(sent) >= 5, kind
+        assert _in_sequence([_raw(rig, f)["COUNTER"] for f in sent]), kind
+        for f in sent:
+            verdict = daemon_side.classify(f.to_message(), f.timestamp)
+            assert verdict.reason is None, (kind, verdict.reason, f.line)
+
+    # the simulated ECU, in the other process, steers to the daemon's set-points...
+    rig.wait_event(
+        rig.sim.log,
+        lambda e: e["event"] == "live.ecu" and e.get("engaged") is True,
+        "live.ecu engaged",
+    )
+    # ...and the vehicle drives along the path, still engaged
+    s0 = rig.status()["deviation"]["s"]
+    _wait_count(dump, steer, len(steer_frames) + 20)
+    after = rig.status()
+    assert after["mode"] == "engaged"
+    assert after["deviation"]["s"] > s0
+    assert abs(after["deviation"]["y_t"]) < 0.3
+
+
+def _speed_frame(rig: Rig, counter: int, raw_speed: int) -> str:
+    """A VEHICLE_SPEED frame with a valid CRC-8 in candump -L form (value not range-checked)."""
+    kind = MessageKind.VEHICLE_SPEED
+    message = rig.dbc.get_message_by_name(kind.value)
+    data = bytearray(
+        message.encode(
+            {"SPEED": raw_speed, "SPEED_VALID": 1, "COUNTER": counter % 16, "CHECKSUM": 0},
+            scaling=False,
+            strict=False,
+        )
+    )
+    data[message.get_signal_by_name("CHECKSUM").start // 8] = rig.protocol.checksum(kind, data)
+    return f"(0.000000) {rig.channel} {message.frame_id:03X}#{data.hex().upper()}"
+
+
+def test_injected_frames_are_counted_by_reason_and_ignored(rig: Rig, candump: StartCandump) -> None:
+    rig.engage()
+    opened = [e for e in rig.daemon.log.events() if e["event"] == "can_bus_opened"]
+    assert opened
+    assert all(e["kernel_filters"] is True for e in opened), opened
+    mark = rig.daemon.log.mark()
+    base = rig.rejections(after=mark)
+    mark = rig.daemon.log.mark()
+    dump = candump()
+    encoder = rig.frame_id(MessageKind.STEER_ANGLE_SENSOR)
+    speed = rig.frame_id(MessageKind.VEHICLE_SPEED)
+
+    # a wrong DLC on the encoder's ID: 5 bytes, then none
+    rig.cansend(f"{encoder:03X}#0102030405")
+    rig.cansend(f"{encoder:03X}#")
+    # IDs the daemon does not receive: unknown, next to a known one, its own STEER_CMD and
+    # CTRL_STATUS, a known ID as an extended frame. The kernel filters drop them all.
+    foreign = [
+        "200#0011223344556677",
+        "7FF#01",
+        f"{encoder + 1:03X}#0000000000000000",
+        f"{rig.frame_id(MessageKind.STEER_CMD):03X}#0000000000000000",
+        f"{rig.frame_id(MessageKind.CTRL_STATUS):03X}#0000000000000000",
+        f"{encoder:08X}#0000000000000000",
+    ]
+    for frame in foreign:
+        rig.cansend(frame)
+
+    # counters and range on VEHICLE_SPEED, with the simulator frozen (see the module doc).
+    # An out-of-range *speed* is rejected without touching the supervisor's inputs (speed
+    # freshness counts accepted frames); an out-of-range encoder value would rightly trip
+    # encoder_invalid until the next good frame.
+    speed_max_raw = round(30.0 / 0.001)  # the DBC's [-30|30] m/s, 0.001 m/s per bit
+    assert rig.dbc.get_message_by_name("VEHICLE_SPEED").get_signal_by_name("SPEED").maximum == 30
+    good = round(SPEED / 0.001)
+    burst = rig.workdir / "burst.log"
+    paused = time.monotonic()
+    os.kill(rig.sim.proc.pid, signal.SIGSTOP)
+    try:
+        dump.sync()  # everything the simulator sent before it froze has been captured
+        last = [f for f in dump.frames() if f.arbitration_id == speed and not f.is_extended_id]
+        p = _raw(rig, last[-1])["COUNTER"] if last else None
+        assert p is not None, "candump saw no VEHICLE_SPEED from the simulator"
+        lines = [
+            _speed_frame(rig, p + 1, good),  # in sequence (or resynchronised): accepted
+            _speed_frame(rig, p + 1, good),  # repeated_counter
+            _speed_frame(rig, p - 3, good),  # 12 steps ahead = 4 behind: stale_counter
+            _speed_frame(rig, p + 2, speed_max_raw + 1000),  # in sequence: out_of_range
+            *(_speed_frame(rig, c, good) for c in range(p + 3, p + 17)),  # accepted, up to p
+        ]
+        burst.write_text("\n".join(lines) + "\n")
+        subprocess.run(["canplayer", "-t", "-g", "1", "-I", str(burst)], check=True, timeout=WAIT)
+    finally:
+        os.kill(rig.sim.proc.pid, signal.SIGCONT)
+    pause = time.monotonic() - paused
+    print(f"\nsimulator frozen for {pause:.3f} s")
+    # the last frame in bus order: once it is counted, every frame before it was handled
+    rig.cansend(f"{encoder:03X}#00")
+
+    expected = {"wrong_dlc": 3, "repeated_counter": 1, "stale_counter": 1, "out_of_range": 1}
+    counted = rig.rejections(
+        after=mark, until=lambda r: r.get("wrong_dlc", 0) >= base.get("wrong_dlc", 0) + 3
+    )
+    delta = {k: counted.get(k, 0) - base.get(k, 0) for k in set(counted) | set(base)}
+    assert {k: v for k, v in delta.items() if v} == expected, (base, counted)
+    for reason in ("unknown_id", "own_id", "extended_id"):
+        assert counted.get(reason, 0) == 0, counted
+
+    # they were on the bus: candump, with no filter, has every injected frame
+    lines_seen = [f.line.split(" ", 2)[2] for f in dump.frames()]
+    for frame in foreign:
+        ident, data = frame.split("#")
+        assert f"{ident}#{data}".upper() in lines_seen, frame
+    for line in lines:
+        assert line.split(" ", 2)[2] in lines_seen
+
+    # ignored: the daemon never left ENGAGED and still is
+    assert pause < MAX_PAUSE, f"the simulator was frozen for {pause:.3f} s"
+    assert rig.daemon.log.since(mark, "mode_transition") == []
+    assert rig.status()["mode"] == "engaged"
+    # the simulator is in sequence again: no rejection after the sentinel
+    steer_after = len([f for f in dump.frames() if _of(rig, MessageKind.STEER_CMD)(f)]) + 10
+    _wait_count(dump, _of(rig, MessageKind.STEER_CMD), steer_after)
+    later = rig.rejections(after=rig.daemon.log.mark())
+    assert later == counted
+
+
+def test_error_frames_reach_bus_health(rig: Rig, candump: StartCandump) -> None:
+    rig.engage()
+    mark = rig.daemon.log.mark()
+    base = rig.rejections(after=mark)
+    dump = candump("-e")  # candump with the error mask set: a peer that sees error frames
+    steer = _of(rig, MessageKind.STEER_CMD)
+
+    def error_frames_counted(n: int) -> dict[str, int]:
+        return rig.rejections(
+            after=mark,
+            until=lambda r: r.get("error_frame", 0) >= base.get("error_frame", 0) + n,
+        )
+
+    # CAN_ERR_CRTL, data[1] = CAN_ERR_CRTL_RX_WARNING: error-warning is not a fault
+    rig.cansend("20000004#0004000000000000")
+    error_frames_counted(1)
+    seen = len([f for f in dump.frames() if steer(f)])
+    later = _wait_count(dump, steer, seen + 3)[-3:]
+    assert all(c.enable for c in _setpoints(rig, later)), "disengaged by an error-warning"
+    assert rig.status()["mode"] == "engaged"
+
+    # CAN_ERR_BUSOFF: bus-off is a fault; the daemon lets go
+    rig.cansend("20000040#0000000000000000")
+    faulted = rig.wait_status(
+        lambda s: s["mode"] == "fault" and "can_bus_off" in _fault_names(s), "can_bus_off"
+    )
+    assert faulted["command"]["enabled"] is False
+    dump.wait_for(
+        lambda f: (
+            f.arbitration_id == rig.frame_id(MessageKind.CTRL_STATUS)
+            and not f.is_extended_id
+            and _raw(rig, f)["CTRL_MODE"] == ControllerMode.FAULT
+            and _raw(rig, f)["FAULT_CODE"] == FaultCode.CAN_BUS_OFF
+        )
+    )
+    dump.wait_for(lambda f: steer(f) and f.data[2] & 1 == 0)
+
+    # CAN_ERR_RESTARTED: error-active again; the fault clears, and the daemon is READY, not
+    # ENGAGED
+    rig.cansend("20000100#0000000000000000")
+    recovered = rig.wait_mode("ready", "standby")
+    assert "can_bus_off" not in _fault_names(recovered)
+    counted = error_frames_counted(3)
+    assert counted.get("error_frame", 0) - base.get("error_frame", 0) == 3, (base, counted)
+    transitions = [
+        (e["from_mode"], e["to_mode"])
+        for e in rig.daemon.log.since(mark)
+        if e["event"] == "mode_transition"
+    ]
+    assert transitions[0] == ("engaged", "fault"), transitions
+    assert ("fault", "engaged") not in transitions
+    # a raw socket may send error frames on vcan, and the kernel delivers them to every socket
+    # whose error mask has the class: candump -e recorded all three
+    errors = [
+        f.arbitration_id
+        for f in dump.frames()
+        if f.is_extended_id and f.arbitration_id & 0x20000000
+    ]
+    assert errors == [0x20000004, 0x20000040, 0x20000100], errors
+
+
+def test_link_down_while_engaged_faults_then_standby(
+    rig: Rig, vcan_link: VcanLink, candump: StartCandump
+) -> None:
+    rig.engage()
+    dump = candump("-D")  # -D: candump keeps running while the interface is down
+    steer = _of(rig, MessageKind.STEER_CMD)
+    _wait_count(dump, lambda f: steer(f) and f.data[2] & 1 == 1, 3)
+    mark = rig.daemon.log.mark()
+
+    vcan_link.set_down()
+    down = rig.wait_status(
+        lambda s: s["mode"] == "fault" and "can_send_failed" in _fault_names(s),
+        "fault with can_send_failed while the link is down",
+    )
+    assert down["command"]["enabled"] is False
+    # still running: ticking and answering while the link stays down
+    assert rig.daemon.alive()
+    again = rig.status()
+    assert again["mode"] == "fault"
+    assert again["tick_age"] is not None
+    assert again["tick_age"] < 1.0
+
+    vcan_link.set_up()
+    rig.wait_mode("ready", "standby")
+    steer_frames = [f for f in dump.frames() if steer(f)]
+    # watch 2 s of set-points after recovery (at 20 Hz): all disabled
+    frames = _wait_count(dump, steer, len(steer_frames) + 40)
+    commands = _setpoints(rig, frames[len(steer_frames) :])
+    assert not any(c.enable for c in commands)
+    enables = [bool(f.data[2] & 1) for f in frames]
+    # enabled until the link went down, disabled ever since: never enabled again by itself
+    assert enables == sorted(enables, reverse=True), enables
+    transitions = [
+        (e["from_mode"], e["to_mode"]) for e in rig.daemon.log.since(mark, "mode_transition")
+    ]
+    assert transitions[0] == ("engaged", "fault"), transitions
+    assert all(to != "engaged" for _, to in transitions), transitions
+    assert rig.status()["mode"] in ("ready", "standby")
+    # and an operator's engage is accepted again: the link is fully back
+    rig.engage()
+    n = len([f for f in dump.frames() if steer(f) and f.data[2] & 1])
+    _wait_count(dump, lambda f: steer(f) and f.data[2] & 1 == 1, n + 3)
+    assert rig.daemon.alive()
+    assert rig.sim.alive()
+
+
+def test_recreated_interface_is_reopened(
+    rig: Rig, vcan_link: VcanLink, candump: StartCandump
+) -> None:
+    # Last but one: the simulator does not reopen its bus, so after this the daemon has no
+    # vehicle (a deleted interface takes every socket bound to it along).
+    rig.engage()
+    mark = rig.daemon.log.mark()
+    vcan_link.delete()
+    rig.wait_status(lambda s: s["mode"] == "fault", "fault with the interface gone")
+    # the receive side hears ENODEV once; the link is marked failed and reopened with backoff
+    failed = rig.wait_event(
+        rig.daemon.log,
+        lambda e: e["event"] == "can_receive_failed",
+        "can_receive_failed",
+        after=mark,
+    )
+    assert "ENODEV" in failed["error"], failed
+    vcan_link.create()
+    opened = rig.wait_event(
+        rig.daemon.log, lambda e: e["event"] == "can_bus_opened", "can_bus_opened", after=mark
+    )
+    assert opened["kernel_filters"] is True
+    dump = candump()
+    steer = _of(rig, MessageKind.STEER_CMD)
+    commands = _setpoints(rig, _wait_count(dump, steer, 10))
+    assert not any(c.enable for c in commands)
+    assert rig.daemon.alive()
+    assert rig.status()["mode"] != "engaged"
+
+
+def test_sigterm_lets_go_and_exits_zero(rig: Rig, candump: StartCandump) -> None:
+    dump = candump()
+    steer = _of(rig, MessageKind.STEER_CMD)
+    dump.wait_for(steer)
+    rig.daemon.proc.terminate()
+    assert rig.daemon.proc.wait(timeout=WAIT) == 0, rig.daemon.log.tail()
+    frames = [f for f in dump.frames() if steer(f)]
+    assert not any(c.enable for c in _setpoints(rig, frames))
+    stopped = rig.wait_event(
+        rig.daemon.log, lambda e: e["event"] == "daemon_stopped", "daemon_stopped"
+    )
+    assert stopped["ticks"] > 0
