@@ -4,7 +4,7 @@
 The physical floor is the serial wire time of a GGA + HDT pair (about 8 ms at 115200 baud) and
 of a CAN frame (about 0.25 ms at 500 kbit/s); this measures what the daemon adds to it.
 
-Set-up (one run per control rate and event-loop selector):
+Set-up (one run per control rate and variant, see ``--variants``):
 
 - **this process** runs the real :class:`implementd.daemon.Daemon` (its asyncio loop, GNSS
   reader, CAN Notifier, control loop, control socket, JSON logging to a file) from an ordinary
@@ -13,11 +13,14 @@ Set-up (one run per control rate and event-loop selector):
   fed by a minimal vehicle-frame generator in its **own thread** (STEER_ANGLE_SENSOR 100 Hz,
   VEHICLE_SPEED 50 Hz, ECU_STATUS 20 Hz, absolute deadlines, it also drains the daemon's
   frames); its CPU time is measured per thread and subtracted;
-- a **writer process** (this script, ``--role writer``) owns the pseudo-terminal's master
-  side and writes GGA then HDT (``implementd.nmea.format_gga``/``format_hdt``, one ``os.write``
-  each) at 20 Hz for a vehicle driving the path at 1 m/s; right after the ``os.write`` of a
-  sentence's last byte it stamps ``time.monotonic()`` (CLOCK_MONOTONIC is system-wide); the
-  stamps go back over its stdout pipe at the end, never inside the sentences;
+- a **writer process** (this script, ``--role writer``; SCHED_FIFO priority 30, above the
+  daemon, standing in for the receiver's own hardware) owns the pseudo-terminal's master side
+  and writes GGA then HDT (``implementd.nmea.format_gga``/``format_hdt``, one ``os.write``
+  each) at 20 Hz for a vehicle driving the path at 1 m/s; it stamps ``time.monotonic()``
+  (CLOCK_MONOTONIC is system-wide) just before and just after each ``os.write``; the stamps go
+  back over its stdout pipe at the end, never inside the sentences. Latencies count from the
+  stamp before the write (the last byte leaves during it; the daemon may wake and read before
+  the writer takes its second stamp), so they include the write system call;
 - a **load process** keeps one core busy: ``implementd sim config/scenarios/paper-field.toml``
   (the offline simulator, CPU-bound, about 4 s a run) in a shell loop, pinned to the last CPU
   with ``sched_setaffinity`` (``--load none`` to run without it).
@@ -36,10 +39,15 @@ Measured, over ``--duration`` s after ``--warmup`` s (READY and engaged by then)
   the window; also the main (event loop) thread and python-can's Notifier thread alone;
 - peak RSS: ``getrusage(RUSAGE_SELF).ru_maxrss`` (whole process, generator included).
 
-``--selector`` picks the event loop's selector: ``epoll`` (asyncio's default on Linux, whose
-timeout has 1 ms resolution, rounded up) or ``select`` (``selectors.SelectSelector``:
-microsecond timeouts). Prints one table per run and the machine context (load average at start
-and end of each run).
+``--variants`` lists the daemon set-ups to compare, run in turn for each rate so that they meet
+the machine's load alike: the event loop's selector, ``epoll`` (asyncio's default on Linux,
+whose timeout has 1 ms resolution, rounded up) or ``select`` (``selectors.SelectSelector``:
+microsecond timeouts); the scheduling policy, ``other`` or ``fifo`` (SCHED_FIFO, priority 20,
+set on this process before the daemon's threads start); ``/freeze``: ``gc.collect();
+gc.freeze()`` once the daemon is built. ``--baseline`` adds, before each, a run without the
+daemon: the same deadline loop doing nothing and a bare reader of the same pty, i.e. what the
+platform alone gives. Prints one table per run and the machine context (load average at start
+and end of each run, how busy all CPUs were over the window, hypervisor steal).
 """
 
 from __future__ import annotations
@@ -272,6 +280,7 @@ class RunResult:
     nmea_rejected: dict[str, int] = field(default_factory=dict)
     window: float = 0.0
     sched: str = "other"
+    freeze: bool = False
     core_tick: list[float] = field(default_factory=list)  # ControlCore.tick alone, s
     can_send: list[float] = field(default_factory=list)  # CanLink.send of STEER_CMD alone, s
     gc_pauses: list[tuple[int, float]] = field(default_factory=list)  # (generation, s)
@@ -369,7 +378,12 @@ def configure_logging(file: FsPath) -> Any:
 
 
 async def run_daemon(
-    args: argparse.Namespace, rate: float, selector: str, sched: str, workdir: FsPath
+    args: argparse.Namespace,
+    rate: float,
+    selector: str,
+    sched: str,
+    freeze: bool,
+    workdir: FsPath,
 ) -> RunResult:
     from implementd.canproto import MessageKind
     from implementd.config import load_config
@@ -377,9 +391,9 @@ async def run_daemon(
     from implementd.nmea import GgaFix, HeadingReading
     from implementd.supervisor import Mode
 
-    channel = f"bench-{os.getpid()}-{rate:g}-{selector}"
+    channel = f"bench-{os.getpid()}-{rate:g}-{selector}-{sched}-{int(time.monotonic())}"
     config = load_config(write_config(workdir, rate, args.gnss_rate, channel))
-    result = RunResult(rate, selector, args.load, load_average(), "", sched=sched)
+    result = RunResult(rate, selector, args.load, load_average(), "", sched=sched, freeze=freeze)
 
     # The pty: this process keeps the slave open (as a receiver's driver would exist whether or
     # not the daemon reads it); the writer process gets the master.
@@ -391,7 +405,7 @@ async def run_daemon(
     os.symlink(os.ttyname(slave), link)
 
     daemon = Daemon(config)
-    if args.gc_freeze:
+    if freeze:
         # What a daemon could do once its configuration, DBC and path are loaded: move every
         # object alive now out of the collector's reach, so no full collection walks them.
         gc.collect()
@@ -517,7 +531,7 @@ async def run_daemon(
         generator.close()
         out, _ = await loop.run_in_executor(None, writer.communicate)
         gc.callbacks.remove(on_gc)
-        if args.gc_freeze:
+        if freeze:
             gc.unfreeze()
         os.close(slave)
         with contextlib.suppress(FileNotFoundError):
@@ -736,7 +750,12 @@ def loop_factory(selector: str) -> Any:
 
 
 def run_once(
-    args: argparse.Namespace, rate: float, selector: str, sched: str, *, baseline: bool = False
+    args: argparse.Namespace,
+    rate: float,
+    selector: str,
+    sched: str,
+    freeze: bool,
+    baseline: bool = False,
 ) -> RunResult:
     set_scheduling(sched)
     with tempfile.TemporaryDirectory(prefix="bench-latency-") as tmp:
@@ -746,7 +765,7 @@ def run_once(
             with asyncio.Runner(loop_factory=loop_factory(selector)) as runner:
                 if baseline:
                     return runner.run(run_baseline(args, rate, selector, sched))
-                return runner.run(run_daemon(args, rate, selector, sched, workdir))
+                return runner.run(run_daemon(args, rate, selector, sched, freeze, workdir))
         finally:
             handle.close()
             set_scheduling("other")
@@ -765,7 +784,7 @@ def print_result(r: RunResult, args: argparse.Namespace) -> None:
     print()
     print(
         f"== control {r.rate:g} Hz, GNSS {args.gnss_rate:g} Hz, selector {r.selector}, "
-        f"scheduling {r.sched}{', gc frozen' if args.gc_freeze else ''}, load {r.load}: "
+        f"scheduling {r.sched}{', gc frozen' if r.freeze else ''}, load {r.load}: "
         f"{r.window:.1f} s, {ticks} ticks ({engaged} engaged), {r.overruns} overruns; "
         f"load average {r.load_start} -> {r.load_end}"
     )
@@ -795,7 +814,7 @@ def print_result(r: RunResult, args: argparse.Namespace) -> None:
                 avail,
                 f"p99 < 1: {verdict(avail['p99'] < 1.0)}",
             ),
-            (f"  {kind}: the daemon's share, os.read -> available", percentiles(d["daemon"]), ""),
+            (f"  {kind} daemon's share: os.read -> available", percentiles(d["daemon"]), ""),
         ]
     for name, p, target in rows:
         print(
@@ -843,29 +862,37 @@ def print_result(r: RunResult, args: argparse.Namespace) -> None:
         print("   notes: " + "; ".join(notes))
 
 
+def parse_variant(text: str) -> tuple[str, str, bool]:
+    parts = text.split("/")
+    if (
+        len(parts) not in (2, 3)
+        or parts[0] not in ("epoll", "select")
+        or parts[1] not in ("other", "fifo")
+        or (len(parts) == 3 and parts[2] != "freeze")
+    ):
+        raise argparse.ArgumentTypeError(f"expected SELECTOR/SCHED[/freeze], got {text!r}")
+    return parts[0], parts[1], len(parts) == 3
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--role", choices=("bench", "writer"), default="bench")
     parser.add_argument("--rates", type=float, nargs="+", default=[50.0, 100.0])
     parser.add_argument(
-        "--selector", choices=("epoll", "select", "both"), default="both", help="event loop"
-    )
-    parser.add_argument(
-        "--sched",
-        choices=("other", "fifo", "both"),
-        default="other",
-        help=f"the daemon's scheduling policy (fifo: SCHED_FIFO priority {FIFO_PRIORITY})",
+        "--variants",
+        nargs="+",
+        type=parse_variant,
+        default=[parse_variant("epoll/other"), parse_variant("select/fifo/freeze")],
+        metavar="SELECTOR/SCHED[/freeze]",
+        help="daemon set-ups, run in turn for each rate: selector epoll|select, scheduling "
+        f"other|fifo (SCHED_FIFO priority {FIFO_PRIORITY}), /freeze: gc.collect(); gc.freeze() "
+        "once the daemon is built (default: epoll/other, as shipped, then select/fifo/freeze)",
     )
     parser.add_argument("--duration", type=float, default=60.0, help="s measured per run")
     parser.add_argument("--warmup", type=float, default=4.0, help="s before measuring")
     parser.add_argument("--gnss-rate", type=float, default=20.0)
     parser.add_argument("--load", choices=("sim", "none"), default="sim")
     parser.add_argument("--json", type=FsPath, help="also write the raw results here")
-    parser.add_argument(
-        "--gc-freeze",
-        action="store_true",
-        help="gc.collect(); gc.freeze() once the daemon is built (a proposed change)",
-    )
     parser.add_argument(
         "--baseline",
         action="store_true",
@@ -884,20 +911,18 @@ def main() -> int:
         f"daemon in this process (pid {os.getpid()}), GNSS writer in a child process, "
         f"load: {'implementd sim paper-field in a loop, pinned to the last CPU' if args.load == 'sim' else 'none'}"  # noqa: E501
     )
-    selectors_ = ["epoll", "select"] if args.selector == "both" else [args.selector]
-    scheds = ["other", "fifo"] if args.sched == "both" else [args.sched]
     results = []
     load = start_load(args.load)
     try:
         time.sleep(1.0 if load is not None else 0.0)
-        for sched in scheds:
-            for rate in args.rates:
-                for selector in selectors_:
-                    if args.baseline:
-                        print_baseline(run_once(args, rate, selector, sched, baseline=True), args)
-                    r = run_once(args, rate, selector, sched)
-                    print_result(r, args)
-                    results.append(r)
+        # Variants interleaved within each rate, so that they meet the machine's load alike.
+        for rate in args.rates:
+            for selector, sched, freeze in args.variants:
+                if args.baseline:
+                    print_baseline(run_once(args, rate, selector, sched, False, True), args)
+                r = run_once(args, rate, selector, sched, freeze)
+                print_result(r, args)
+                results.append(r)
     finally:
         stop_load(load)
     print()
@@ -908,6 +933,7 @@ def main() -> int:
                 "rate": r.rate,
                 "selector": r.selector,
                 "sched": r.sched,
+                "gc_freeze": r.freeze,
                 "load": r.load,
                 "load_average": [r.load_start, r.load_end],
                 "lateness_ms": percentiles(r.lateness),
