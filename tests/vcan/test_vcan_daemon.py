@@ -58,6 +58,7 @@ import cantools
 import pytest
 
 from implementd.canproto import (
+    CAN_ERR_MASK,
     CanProtocol,
     CanReceiver,
     ControllerMode,
@@ -69,8 +70,6 @@ from implementd.canproto import (
     SetpointCommand,
     load_protocol,
 )
-from implementd.sim.demo import DEFAULT_DATUM, write_daemon_config, write_path_csv
-from implementd.sim.scenario import load_scenario
 
 from .conftest import ENV_VAR, WAIT, Candump, CandumpFrame, VcanLink, _problem
 
@@ -85,6 +84,7 @@ STARTUP = 240.0
 # Longest the simulator may be frozen for the counter injections; the daemon's thresholds
 # (encoder, speed, heading: 1.0 s; GNSS: epoch + 1.0 s; ECU 1.5 s) are well above it.
 MAX_PAUSE = 0.7
+MARKER_ID = 0x1FFFFFFE  # extended: on the bus for candump, filtered out for the daemon
 
 StartCandump = Callable[..., Candump]
 
@@ -331,6 +331,11 @@ class Rig:
 
 
 def _daemon_config(rig_dir: Path, scenario_file: Path, socket_path: Path, channel: str) -> Path:
+    # imported here, not at collection: scipy & co. take long to import in the guest, and here
+    # it overlaps with the simulator's start
+    from implementd.sim.demo import DEFAULT_DATUM, write_daemon_config, write_path_csv
+    from implementd.sim.scenario import load_scenario
+
     scenario = load_scenario(scenario_file)
     run = scenario.runs[0]
     path_file = rig_dir / "path.csv"
@@ -380,10 +385,10 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
     socket_path = socket_dir / "ctl.sock"
     scenario_file = workdir / "vcan-straight.toml"
     scenario_file.write_text(SCENARIO)
-    config = _daemon_config(workdir, scenario_file, socket_path, channel)
     python = sys.executable
-    # both at once: each takes long to start in the guest; the daemon retries the serial port
+    # nearly at once: each takes long to start in the guest; the daemon retries the serial port
     # until the simulator has created it
+    t0 = time.monotonic()
     sim = Child.spawn(
         "simulator",
         [
@@ -404,6 +409,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
         ],
         workdir / "sim.log",
     )
+    config = _daemon_config(workdir, scenario_file, socket_path, channel)
     daemon = Child.spawn(
         "daemon",
         [python, "-m", "implementd.cli", "run", "--config", str(config), "--json-logs"],
@@ -419,10 +425,11 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
         dbc=cantools.database.load_file(str(DBC)),
     )
     try:
-        t0 = time.monotonic()
+        started = time.monotonic() - t0
         rig.wait_mode("ready", timeout=STARTUP)
         print(
-            f"\nvcan daemon rig: READY {time.monotonic() - t0:.1f} s after both processes started"
+            f"\nvcan daemon rig: daemon started {started:.1f} s after the simulator, READY "
+            f"{time.monotonic() - t0:.1f} s after the simulator started"
         )
         yield rig
     finally:
@@ -452,6 +459,14 @@ def _print_load(rig: Rig) -> None:
             f"  simulator: {len(stalls)} stalls > 0.25 s (longest {max(stalls, default=0.0)} s), "
             f"{len(flips)} ECU engage/release changes"
         )
+        link = [
+            e
+            for e in rig.daemon.log.events()
+            if e["event"].startswith("can_") and e["event"] != "can_frames_rejected"
+        ]
+        for e in link[:40]:
+            extra = {k: e[k] for k in ("error", "opens", "kernel_filters", "reason") if k in e}
+            print(f"  daemon {e.get('timestamp', '')} {e['event']} {extra}")
 
 
 # -- decoding captures ---------------------------------------------------------------------------
@@ -623,7 +638,10 @@ def test_injected_frames_are_counted_by_reason_and_ignored(rig: Rig, candump: St
     paused = time.monotonic()
     os.kill(rig.sim.proc.pid, signal.SIGSTOP)
     try:
-        dump.sync()  # everything the simulator sent before it froze has been captured
+        # once candump has this frame, it has everything the simulator sent before it froze
+        # (the daemon's kernel filters drop it: an extended ID)
+        rig.cansend(f"{MARKER_ID:08X}#5354")
+        dump.wait_for(lambda f: f.is_extended_id and f.arbitration_id == MARKER_ID)
         last = [f for f in dump.frames() if f.arbitration_id == speed and not f.is_extended_id]
         p = _raw(rig, last[-1])["COUNTER"] if last else None
         assert p is not None, "candump saw no VEHICLE_SPEED from the simulator"
@@ -675,7 +693,9 @@ def test_error_frames_reach_bus_health(rig: Rig, candump: StartCandump) -> None:
     rig.engage()
     mark = rig.daemon.log.mark()
     base = rig.rejections(after=mark)
-    dump = candump("-e")  # candump with the error mask set: a peer that sees error frames
+    # a second candump socket on the interface that passes no data frame (inverted 0:0) and
+    # every error class (candump's -e cannot be combined with -L)
+    dump = candump(f"{rig.channel},0~0,#{CAN_ERR_MASK:X}")
     steer = _of(rig, MessageKind.STEER_CMD)
 
     def error_frames_counted(n: int) -> dict[str, int]:
@@ -723,7 +743,7 @@ def test_error_frames_reach_bus_health(rig: Rig, candump: StartCandump) -> None:
     assert transitions[0] == ("engaged", "fault"), transitions
     assert ("fault", "engaged") not in transitions
     # a raw socket may send error frames on vcan, and the kernel delivers them to every socket
-    # whose error mask has the class: candump -e recorded all three
+    # whose error mask has the class: candump's error socket recorded all three
     errors = [
         f.arbitration_id
         for f in dump.frames()
@@ -794,7 +814,8 @@ def test_recreated_interface_is_reopened(
         "can_receive_failed",
         after=mark,
     )
-    assert "ENODEV" in failed["error"], failed
+    # deleting an up interface takes it down first: ENETDOWN or ENODEV, whichever is pending
+    assert "ENODEV" in failed["error"] or "ENETDOWN" in failed["error"], failed
     vcan_link.create()
     opened = rig.wait_event(
         rig.daemon.log, lambda e: e["event"] == "can_bus_opened", "can_bus_opened", after=mark
