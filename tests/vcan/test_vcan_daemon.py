@@ -1,17 +1,17 @@
 """The daemon and the simulator as separate processes on a real SocketCAN interface (vcan0).
 
 The deployment topology: ``implementd run`` (``[can] interface = "socketcan"``, ``channel =
-"vcan0"``) and ``implementd sim SCENARIO --live`` are two processes, started once for the whole
-module; NMEA goes over the simulator's pseudo-terminal, CAN over vcan0. This test process is a
-third party on the bus: can-utils ``candump`` records what the two send and the frames are
-decoded here with the project's DBC; ``cansend`` and ``canplayer`` inject broken frames; the
-daemon is driven and observed over its control socket (a tiny JSON client below) and through
-its JSON log (the ``summary`` line carries the receiver's rejection counts, which the status
-reply does not).
+"vcan0"``) and the live vehicle simulator are two processes, started once for the whole module;
+NMEA goes over the simulator's pseudo-terminal, CAN over vcan0. This test process is a third
+party on the bus: can-utils ``candump`` records what the two send and the frames are decoded
+here with the project's DBC; ``cansend`` and ``canplayer`` inject broken frames; the daemon is
+driven and observed over its control socket (a tiny JSON client below) and through its JSON log
+(the ``summary`` line carries the receiver's rejection counts, which the status reply does not).
 
-Rates suit the emulated guest, which is about 13x slower than the host: control at 20 Hz (the
-simulated ECU drops a set-point older than 0.1 s), GNSS at 5 Hz, walking pace on a long
-straight, and staleness thresholds of about a second.
+Rates suit the emulated guest, about 13x slower than the host and shared by three Python
+processes: the daemon at 10 Hz, the simulator (``live_sim.py``: ``implementd sim --live``'s
+LiveVehicle with its rates as options) at a fifth of its defaults, GNSS at 5 Hz, walking pace
+on a long straight, staleness thresholds of about a second.
 
 What the kernel does with the daemon's socket
 ---------------------------------------------
@@ -71,12 +71,27 @@ from implementd.canproto import (
     load_protocol,
 )
 
-from .conftest import ENV_VAR, WAIT, Candump, CandumpFrame, VcanLink, _problem
+from .conftest import (
+    CAN_EFF_FLAG,
+    ENV_VAR,
+    WAIT,
+    Candump,
+    CandumpFrame,
+    VcanLink,
+    _problem,
+    _raw_send,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 DBC = REPO / "dbc" / "implementd.dbc"
 SPEED = 0.5  # m/s
-CONTROL_RATE = 20.0  # Hz
+CONTROL_RATE = 10.0  # Hz
+# The simulator's rates (Hz) and its ECU's set-point timeout (s): a fifth of its defaults, so
+# that the emulated guest keeps up (see live_sim.py)
+SIM_RATES = (
+    "--physics-rate", "20", "--encoder-rate", "20", "--speed-rate", "10", "--ecu-rate", "5",
+    "--setpoint-timeout", "0.5",
+)  # fmt: skip
 MAX_STEERING_DEG = 30.0
 # Each new Python process imports implementd (numpy, scipy, cantools...) over 9p in the guest:
 # 10-60 s each, more on a loaded machine. Both start at once.
@@ -117,7 +132,7 @@ encoder_noise_deg = 0.05
 seed = 7
 
 [control]
-rate = 20.0
+rate = 10.0
 speed = 0.5
 k_y = 0.21
 k_theta = 0.63
@@ -393,19 +408,15 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
         "simulator",
         [
             python,
-            "-m",
-            "implementd.cli",
-            "sim",
+            str(Path(__file__).with_name("live_sim.py")),
             str(scenario_file),
-            "--live",
             "--serial-link",
             str(workdir / "gnss-tty"),
-            "--can-interface",
-            "socketcan",
             "--can-channel",
             channel,
             "--speed",
             str(SPEED),
+            *SIM_RATES,
         ],
         workdir / "sim.log",
     )
@@ -523,7 +534,7 @@ def test_engaged_setpoints_on_the_bus_decode_with_the_dbc(rig: Rig, candump: Sta
     dump = candump()
     rig.engage()
     steer = _of(rig, MessageKind.STEER_CMD)
-    frames = _wait_count(dump, lambda f: steer(f) and f.data[2] & 1 == 1, 40)
+    frames = _wait_count(dump, lambda f: steer(f) and f.data[2] & 1 == 1, 20)
     steer_frames = [f for f in dump.frames() if steer(f)]
     commands = _setpoints(rig, steer_frames)
     # one counter step per frame: the capture has every frame the daemon sent
@@ -531,14 +542,14 @@ def test_engaged_setpoints_on_the_bus_decode_with_the_dbc(rig: Rig, candump: Sta
     enables = [c.enable for c in commands]
     first_enabled = enables.index(True)
     assert all(enables[first_enabled:]), "a disabled set-point while engaged"
-    assert len(frames) >= 40
+    assert len(frames) >= 20
     for command in commands[first_enabled:]:
         assert math.isfinite(command.angle)
         assert abs(math.degrees(command.angle)) <= MAX_STEERING_DEG + 1e-9
-    # about 20 Hz (the kernel's receive timestamps; a generous band for the emulated guest)
+    # the control rate (the kernel's receive timestamps; a generous band for the guest)
     span = steer_frames[-1].timestamp - steer_frames[first_enabled].timestamp
     rate = (len(steer_frames) - 1 - first_enabled) / span
-    assert 5.0 < rate < 1.5 * CONTROL_RATE, rate
+    assert 0.3 * CONTROL_RATE < rate < 1.5 * CONTROL_RATE, rate
 
     # CTRL_STATUS says the same as the control socket: engaged, backstepping, the rear weeder
     vehicle = CanReceiver(rig.protocol, node=Node.VEHICLE_ECU)
@@ -577,7 +588,7 @@ def test_engaged_setpoints_on_the_bus_decode_with_the_dbc(rig: Rig, candump: Sta
     )
     # ...and the vehicle drives along the path, still engaged
     s0 = rig.status()["deviation"]["s"]
-    _wait_count(dump, steer, len(steer_frames) + 20)
+    _wait_count(dump, steer, len(steer_frames) + 10)
     after = rig.status()
     assert after["mode"] == "engaged"
     assert after["deviation"]["s"] > s0
@@ -640,7 +651,7 @@ def test_injected_frames_are_counted_by_reason_and_ignored(rig: Rig, candump: St
     try:
         # once candump has this frame, it has everything the simulator sent before it froze
         # (the daemon's kernel filters drop it: an extended ID)
-        rig.cansend(f"{MARKER_ID:08X}#5354")
+        _raw_send(rig.channel, MARKER_ID | CAN_EFF_FLAG, b"ST")  # no exec while frozen
         dump.wait_for(lambda f: f.is_extended_id and f.arbitration_id == MARKER_ID)
         last = [f for f in dump.frames() if f.arbitration_id == speed and not f.is_extended_id]
         p = _raw(rig, last[-1])["COUNTER"] if last else None
@@ -683,7 +694,7 @@ def test_injected_frames_are_counted_by_reason_and_ignored(rig: Rig, candump: St
     assert rig.daemon.log.since(mark, "mode_transition") == []
     assert rig.status()["mode"] == "engaged"
     # the simulator is in sequence again: no rejection after the sentinel
-    steer_after = len([f for f in dump.frames() if _of(rig, MessageKind.STEER_CMD)(f)]) + 10
+    steer_after = len([f for f in dump.frames() if _of(rig, MessageKind.STEER_CMD)(f)]) + 5
     _wait_count(dump, _of(rig, MessageKind.STEER_CMD), steer_after)
     later = rig.rejections(after=rig.daemon.log.mark())
     assert later == counted
@@ -777,8 +788,8 @@ def test_link_down_while_engaged_faults_then_standby(
     vcan_link.set_up()
     rig.wait_mode("ready", "standby")
     steer_frames = [f for f in dump.frames() if steer(f)]
-    # watch 2 s of set-points after recovery (at 20 Hz): all disabled
-    frames = _wait_count(dump, steer, len(steer_frames) + 40)
+    # watch 2 s of set-points after recovery: all disabled
+    frames = _wait_count(dump, steer, len(steer_frames) + round(2 * CONTROL_RATE))
     commands = _setpoints(rig, frames[len(steer_frames) :])
     assert not any(c.enable for c in commands)
     enables = [bool(f.data[2] & 1) for f in frames]
