@@ -12,6 +12,8 @@ What is timed (each a real object fed real inputs, as the daemon feeds them):
 - ``geodesy.geodetic_to_enu`` (pymap3d) of one GGA position;
 - ``ControlCore.on_gnss`` of one epoch's GGA + HDT events (geodesy, jump check, pairing,
   estimator);
+- ``gc.collect()`` (a full collection) once a whole ``Daemon`` is built (imports, DBC, path),
+  and again after ``gc.freeze()``;
 - ``ControlCore.tick`` of an engaged core on a 500 m straight (estimator -> projection of O and
   T -> law -> supervisor -> STEER_CMD), fed encoder/speed/ECU frames and 20 Hz GNSS between
   ticks (not timed), like ``tests/test_runtime.py``'s World.
@@ -442,6 +444,68 @@ def core_rows(args: argparse.Namespace) -> list[Row]:
     return [row_tick, row_paced, row_gnss]
 
 
+def gc_rows(args: argparse.Namespace) -> list[Row]:
+    """A full collection with a whole Daemon built (imports, DBC, path), then after freeze."""
+    import gc
+
+    from implementd.daemon import Daemon
+
+    with tempfile.TemporaryDirectory() as tmp:
+        workdir = FsPath(tmp)
+        xs = np.arange(0.0, 300.0 + 1e-9, 0.1)
+        path_file = workdir / "path.csv"
+        lines = [f"# datum: {DATUM.latitude_deg}, {DATUM.longitude_deg}, {DATUM.height_m}", "x,y"]
+        lines += [f"{x:.3f},0.0" for x in xs]
+        path_file.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        file = workdir / "implementd.toml"
+        file.write_text(
+            f"""
+[gnss]
+port = "{workdir / "tty"}"
+[can]
+interface = "virtual"
+channel = "bench-core-gc"
+dbc = "{DBC}"
+[control]
+socket = ""
+[path]
+file = "{path_file}"
+smoothing_length = 0.0
+""",
+            encoding="utf-8",
+        )
+        import logging
+
+        import structlog
+
+        structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+        daemon = Daemon(load_config(file))
+        tracked = len(gc.get_objects())
+        repeats = max(3, args.repeats // 3)
+
+        def collect(_: int) -> object:
+            return gc.collect()
+
+        before = measure(
+            "gc.collect(), Daemon built",
+            collect,
+            number=1,
+            repeats=repeats,
+            note=f"full collection, {tracked} objects tracked",
+        )
+        gc.freeze()
+        after = measure(
+            "gc.collect() after gc.freeze()",
+            collect,
+            number=1,
+            repeats=repeats,
+            note=f"{gc.get_freeze_count()} objects frozen",
+        )
+        gc.unfreeze()
+        del daemon
+    return [before, after]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--number", type=int, default=2000, help="calls per batch")
@@ -453,7 +517,7 @@ def main() -> int:
     print("bench_core:", machine_context())
     print(f"numpy {np.__version__}; timer perf_counter_ns; {args.repeats} x {args.number} calls")
     rows: list[Row] = []
-    for part in (projection_rows, law_rows, can_rows, nmea_rows, core_rows):
+    for part in (projection_rows, law_rows, can_rows, nmea_rows, core_rows, gc_rows):
         rows += part(args)
     width = max(len(r.name) for r in rows)
     print(f"{'call':<{width}} {'median':>8} {'min':>8} {'p99':>8}  note")

@@ -898,6 +898,11 @@ def main() -> int:
         action="store_true",
         help="also run, per configuration, a bare deadline loop and pty reader without daemon",
     )
+    parser.add_argument(
+        "--switch-interval",
+        type=float,
+        help="sys.setswitchinterval() for this process (s; Python's default is 0.005)",
+    )
     parser.add_argument("--keep", type=FsPath, help="copy each run's daemon log to this directory")
     # writer role
     parser.add_argument("--fd", type=int, help=argparse.SUPPRESS)
@@ -906,10 +911,13 @@ def main() -> int:
     if args.role == "writer":
         return writer_main(args)
 
+    if args.switch_interval is not None:
+        sys.setswitchinterval(args.switch_interval)
     print("bench_latency:", machine_context())
     print(
         f"daemon in this process (pid {os.getpid()}), GNSS writer in a child process, "
         f"load: {'implementd sim paper-field in a loop, pinned to the last CPU' if args.load == 'sim' else 'none'}"  # noqa: E501
+        f"; GIL switch interval {1e3 * sys.getswitchinterval():g} ms"
     )
     results = []
     load = start_load(args.load)
