@@ -290,8 +290,12 @@ def _check_tick(world: World, engaged_ever: bool) -> None:
     assert out is not None
     decision = out.decision
     assert math.isfinite(out.angle)
-    assert abs(out.angle) <= world.config.vehicle.max_steering_angle + 1e-9
+    # any angle on the wire is inside the DBC's range; an enabled one inside the vehicle's
+    # (a disabled frame carries the measured angle, which the encoder may put past the
+    # steering limit: found by the long profile)
+    assert SETPOINT[0] - 1e-9 <= out.angle <= SETPOINT[1] + 1e-9
     if out.enabled:
+        assert abs(out.angle) <= world.config.vehicle.max_steering_angle + 1e-9
         assert engaged_ever
         assert decision.mode is Mode.ENGAGED
         assert not decision.faults
