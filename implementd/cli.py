@@ -144,6 +144,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     import asyncio
     import tempfile
 
+    from implementd.daemon import new_event_loop
     from implementd.sim.demo import run_demo, structlog_quiet
 
     structlog_quiet()
@@ -155,8 +156,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         f"GNSS at {scenario.sensors.gnss_rate:g} Hz over a pseudo-terminal, "
         "CAN over python-can"
     )
-    with tempfile.TemporaryDirectory(prefix="implementd-demo-") as workdir:
-        result = asyncio.run(
+    with (
+        tempfile.TemporaryDirectory(prefix="implementd-demo-") as workdir,
+        asyncio.Runner(loop_factory=new_event_loop) as runner,
+    ):
+        result = runner.run(
             run_demo(
                 scenario,
                 run,
@@ -240,15 +244,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import asyncio
 
     from implementd.config import load_config
-    from implementd.daemon import Daemon
+    from implementd.daemon import Daemon, new_event_loop
     from implementd.io.sd_notify import SdNotifier
     from implementd.logs import configure_logging
 
     configure_logging(json=args.json_logs, level=args.log_level)
     config = load_config(args.config)
-    with SdNotifier.from_environment() as notifier:
+    with (
+        SdNotifier.from_environment() as notifier,
+        asyncio.Runner(loop_factory=new_event_loop) as runner,
+    ):
         daemon = Daemon(config, notifier=notifier)
-        asyncio.run(daemon.run(install_signal_handlers=True))
+        runner.run(daemon.run(install_signal_handlers=True))
     return 1 if daemon.failed_task is not None else 0
 
 

@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import math
+import selectors
 import signal
 import time
 from collections.abc import Callable
@@ -81,6 +83,16 @@ class LoopStats:
             "lateness_max_ms": round(self.max_lateness * 1e3, 3),
             "work_p99_ms": round(float(np.percentile(work, 99)) * 1e3, 3),
         }
+
+
+def new_event_loop() -> asyncio.AbstractEventLoop:
+    """The daemon's event loop: a ``select`` selector, not the default epoll.
+
+    CPython's epoll selector rounds every timeout up to the next millisecond, so each tick would
+    wake 0-1 ms late even on an idle machine; select takes microseconds. The daemon watches a
+    dozen descriptors, far below select's 1024 limit.
+    """
+    return asyncio.SelectorEventLoop(selectors.SelectSelector())
 
 
 class Daemon:
@@ -219,6 +231,11 @@ class Daemon:
         }
 
     async def run(self, *, install_signal_handlers: bool = False) -> None:
+        # Everything allocated so far (modules, path, DBC) lives as long as the process: freeze
+        # it out of the collector, so that a full collection costs microseconds, not the
+        # 50-70 ms stall of ~85,000 tracked objects (docs/performance.md).
+        gc.collect()
+        gc.freeze()
         loop = asyncio.get_running_loop()
         if install_signal_handlers:
             for signum in (signal.SIGTERM, signal.SIGINT):
