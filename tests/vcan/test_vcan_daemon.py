@@ -773,12 +773,21 @@ def test_link_down_while_engaged_faults_then_standby(
     mark = rig.daemon.log.mark()
 
     vcan_link.set_down()
+    went_down = time.monotonic()
     down = rig.wait_status(
         lambda s: s["mode"] == "fault" and "can_send_failed" in _fault_names(s),
         "fault with can_send_failed while the link is down",
     )
     assert down["command"]["enabled"] is False
-    # still running: ticking and answering while the link stays down
+    # still running while the link stays down: 2 s of control ticks (the summary counts them)
+    ticks = rig.wait_event(
+        rig.daemon.log, lambda e: e["event"] == "summary", "summary", after=rig.daemon.log.mark()
+    )["ticks"]
+    rig.wait_event(
+        rig.daemon.log,
+        lambda e: e["event"] == "summary" and e["ticks"] >= ticks + 2 * CONTROL_RATE,
+        "2 s of ticks with the link down",
+    )
     assert rig.daemon.alive()
     again = rig.status()
     assert again["mode"] == "fault"
@@ -786,6 +795,13 @@ def test_link_down_while_engaged_faults_then_standby(
     assert again["tick_age"] < 1.0
 
     vcan_link.set_up()
+    down_for = time.monotonic() - went_down
+    # A socket bound to a down interface gets ENETDOWN at once, so each reopen fails again
+    # straight away; the reopens must back off (CanSettings: 0.1 s doubling to 2 s) instead of
+    # churning sockets (and log lines) every recovery-loop pass (0.1 s) for as long as it is down.
+    opens = len(rig.daemon.log.since(mark, "can_bus_opened"))
+    bound = 2 + math.log2(1 + down_for / 0.1) + down_for / 2.0
+    assert opens <= bound, f"{opens} reopens in {down_for:.1f} s with the link down"
     rig.wait_mode("ready", "standby")
     steer_frames = [f for f in dump.frames() if steer(f)]
     # watch 2 s of set-points after recovery: all disabled
