@@ -71,6 +71,10 @@ from implementd.supervisor import (
 
 GnssEvent = GgaFix | HeadingReading | VtgSpeed
 
+# How far past the configured steering limit a measured angle may be (mechanical compliance,
+# encoder offset) before it is taken for a broken encoder.
+_ENCODER_MARGIN = math.radians(5.0)
+
 
 @dataclass(frozen=True, slots=True)
 class TickOutput:
@@ -120,6 +124,7 @@ class ControlCore:
         self._heading_at: float | None = None
         self._ecu: EcuStatus | None = None
         self._steering: SteeringReading | None = None
+        self._steering_implausible = False
         self._setpoint_counter = RollingCounter(0)
         self._status_counter = RollingCounter(0)
         self._hold_angle: float | None = None
@@ -187,6 +192,13 @@ class ControlCore:
 
     def on_can(self, reading: Reading) -> None:
         if isinstance(reading, SteeringReading):
+            # Within the DBC's range but past what the wheels can do: a broken encoder, not a
+            # measurement. Not used, and reported invalid until a plausible one arrives.
+            limit = self.config.vehicle.max_steering_angle + _ENCODER_MARGIN
+            self._steering_implausible = abs(reading.angle) > limit
+            if self._steering_implausible:
+                self.counters["encoder_implausible"] += 1
+                return
             self._steering = reading
             self.estimator.on_steering(reading.angle, reading.received_at)
         elif isinstance(reading, SpeedReading):
@@ -289,7 +301,7 @@ class ControlCore:
             fix_quality=self._fix_quality,
             heading_at=self._heading_at,
             encoder_at=encoder.last_fresh_at,
-            encoder_valid=encoder.latest_value_ok,
+            encoder_valid=encoder.latest_value_ok and not self._steering_implausible,
             speed_at=speed.last_accepted_at,
             speed_from_can=self.config.can.speed_from_can,
             ecu_at=ecu_status.last_accepted_at,

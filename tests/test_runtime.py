@@ -201,3 +201,17 @@ def test_path_without_datum_is_refused(tmp_path: FilePath) -> None:
     path = Path.from_enu(np.array([[0.0, 0.0], [50.0, 0.0]]), smoothing_length=0.0)
     with pytest.raises(ConfigError, match="datum"):
         ControlCore(config, load_protocol(config.can.dbc), path)
+
+
+def test_implausible_encoder_angle_is_invalid(tmp_path: FilePath) -> None:
+    """An angle within the DBC's +-40 deg but past the wheels' 30 deg + 5 deg is not used."""
+    world = World(tmp_path)
+    world.run(0.0, 1.0)
+    assert world.core.request_engage(1.0).accepted
+    world.steering = math.radians(38.0)
+    ticks = world.run(1.0, 1.2)
+    assert not ticks[-1][1]
+    assert Fault.ENCODER_INVALID in world.core.last_output.decision.faults  # type: ignore[union-attr]
+    assert world.core.counters["encoder_implausible"] > 0
+    # disabled at the last plausible measured angle, never at the implausible one
+    assert ticks[-1][2] == pytest.approx(0.0, abs=1e-4)
