@@ -51,7 +51,13 @@ blocks that loop for long:
   ``LOG_SUMMARY_INTERVAL``, and one info line when sends succeed again.
 * **Reopen** (:meth:`CanLink.reopen`): shut the Notifier and bus down, then recreate them; the
   first attempt is immediate, then exponential backoff from ``reopen_initial`` doubling to
-  ``reopen_max``. :meth:`CanLink.close` (or cancellation) ends a reopen in progress.
+  ``reopen_max``. :meth:`CanLink.close` (or cancellation) ends a reopen in progress. A link
+  that *failed* less than ``reopen_max`` after it was opened backs off across calls too: the
+  first attempt then waits ``reopen_initial``, doubling with each such quick failure up to
+  ``reopen_max``, and the delay resets once a reopened link has held for ``reopen_max``. A
+  SocketCAN socket bound to an interface that is down gets ENETDOWN at once, so without this
+  a caller that reopens whenever the link fails would recreate a socket (and log it) on every
+  pass for as long as the interface stays down.
 * **Close**: the Notifier is stopped first (its thread is joined in a worker thread, bounded
   by the thread's ``_NOTIFIER_POLL`` receive timeout) and only then is the bus shut down, so
   the thread never reads a closed bus. Frames still queued for the loop are dropped; after
@@ -267,6 +273,7 @@ class CanLink:
         )
         self._lock = asyncio.Lock()
         self._epoch = 0  # bumped by close(): a reopen() in progress gives up
+        self._quick_fail_delay = 0.0  # s before reopen()'s first attempt (see the module doc)
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
         self._listener: _Listener | None = None
@@ -409,6 +416,18 @@ class CanLink:
             raise ValueError(f"max_attempts must be >= 1 or None, got {max_attempts}")
         settings = self._settings
         epoch = self._epoch
+        opened_at = self._opened_at
+        if (
+            self._failed
+            and opened_at is not None
+            and self._clock() - opened_at < settings.reopen_max
+        ):
+            self._quick_fail_delay = min(
+                max(2.0 * self._quick_fail_delay, settings.reopen_initial), settings.reopen_max
+            )
+            await asyncio.sleep(self._quick_fail_delay)
+        else:
+            self._quick_fail_delay = 0.0
         delay = settings.reopen_initial
         attempt = 0
         while True:
