@@ -11,7 +11,7 @@ driven and observed over its control socket (a tiny JSON client below) and throu
 Rates suit the emulated guest, about 13x slower than the host and shared by three Python
 processes: the daemon at 10 Hz, the simulator (``live_sim.py``: ``implementd sim --live``'s
 LiveVehicle with its rates as options) at a fifth of its defaults, GNSS at 5 Hz, walking pace
-on a long straight, staleness thresholds of about a second.
+on a long straight, staleness thresholds of about 2 s.
 
 What the kernel does with the daemon's socket
 ---------------------------------------------
@@ -97,8 +97,8 @@ MAX_STEERING_DEG = 30.0
 # 10-60 s each, more on a loaded machine. Both start at once.
 STARTUP = 240.0
 # Longest the simulator may be frozen for the counter injections; the daemon's thresholds
-# (encoder, speed, heading: 1.0 s; GNSS: epoch + 1.0 s; ECU 1.5 s) are well above it.
-MAX_PAUSE = 0.7
+# (encoder, speed, heading: 2 s; GNSS: epoch + 2 s; ECU 2.5 s) are well above it.
+MAX_PAUSE = 1.0
 MARKER_ID = 0x1FFFFFFE  # extended: on the bus for candump, filtered out for the daemon
 
 StartCandump = Callable[..., Candump]
@@ -153,9 +153,9 @@ law = "backstepping"
 # Keys write_daemon_config does not set (appended to its [supervisor] table), then a table of
 # our own. Its own encoder/speed ages and [can] are adjusted in _daemon_config.
 CONFIG_EXTRA = """\
-ecu_max_age = 1.5
-gnss_late = 1.0
-heading_max_age = 1.0
+ecu_max_age = 2.5
+gnss_late = 2.0
+heading_max_age = 2.0
 fault_hold = 0.5
 
 [logging]
@@ -369,12 +369,13 @@ def _daemon_config(rig_dir: Path, scenario_file: Path, socket_path: Path, channe
         extra=CONFIG_EXTRA,
     )
     text = config.read_text()
-    # write_daemon_config tunes these for one shared process; two processes on a slow guest
-    # get more headroom, and so does the CAN link's missing-frames watchdog.
+    # write_daemon_config tunes these for one shared process; two processes on a slow guest,
+    # where either may stall for a second, get more headroom, and so does the CAN link's
+    # missing-frames watchdog. Faults the tests provoke (send failures, bus-off) are immediate.
     for key in ("encoder_max_age", "speed_max_age"):
-        text, n = re.subn(rf"(?m)^{key} = .*$", f"{key} = 1.0", text)
+        text, n = re.subn(rf"(?m)^{key} = .*$", f"{key} = 2.0", text)
         assert n == 1, key
-    text, n = re.subn(r"(?m)^\[can\]$", "[can]\nmissing_frames_timeout = 1.0", text)
+    text, n = re.subn(r"(?m)^\[can\]$", "[can]\nmissing_frames_timeout = 2.0", text)
     assert n == 1
     config.write_text(text)
     return config
@@ -645,7 +646,8 @@ def test_injected_frames_are_counted_by_reason_and_ignored(rig: Rig, candump: St
     speed_max_raw = round(30.0 / 0.001)  # the DBC's [-30|30] m/s, 0.001 m/s per bit
     assert rig.dbc.get_message_by_name("VEHICLE_SPEED").get_signal_by_name("SPEED").maximum == 30
     good = round(SPEED / 0.001)
-    burst = rig.workdir / "burst.log"
+    # canplayer reads the frames from stdin: started now, so that nothing execs while frozen
+    player = subprocess.Popen(["canplayer", "-t", "-g", "1"], stdin=subprocess.PIPE)
     paused = time.monotonic()
     os.kill(rig.sim.proc.pid, signal.SIGSTOP)
     try:
@@ -663,10 +665,13 @@ def test_injected_frames_are_counted_by_reason_and_ignored(rig: Rig, candump: St
             _speed_frame(rig, p + 2, speed_max_raw + 1000),  # in sequence: out_of_range
             *(_speed_frame(rig, c, good) for c in range(p + 3, p + 17)),  # accepted, up to p
         ]
-        burst.write_text("\n".join(lines) + "\n")
-        subprocess.run(["canplayer", "-t", "-g", "1", "-I", str(burst)], check=True, timeout=WAIT)
+        player.communicate(("\n".join(lines) + "\n").encode(), timeout=WAIT)
+        assert player.returncode == 0, player.returncode
     finally:
         os.kill(rig.sim.proc.pid, signal.SIGCONT)
+        if player.poll() is None:
+            player.kill()
+            player.wait()
     pause = time.monotonic() - paused
     print(f"\nsimulator frozen for {pause:.3f} s")
     # the last frame in bus order: once it is counted, every frame before it was handled
