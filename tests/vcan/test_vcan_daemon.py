@@ -647,7 +647,7 @@ def test_injected_frames_are_counted_by_reason_and_ignored(rig: Rig, candump: St
     assert rig.dbc.get_message_by_name("VEHICLE_SPEED").get_signal_by_name("SPEED").maximum == 30
     good = round(SPEED / 0.001)
     # canplayer reads the frames from stdin: started now, so that nothing execs while frozen
-    player = subprocess.Popen(["canplayer", "-t", "-g", "1"], stdin=subprocess.PIPE)
+    player = subprocess.Popen(["canplayer", "-t", "-g", "0"], stdin=subprocess.PIPE)
     paused = time.monotonic()
     os.kill(rig.sim.proc.pid, signal.SIGSTOP)
     try:
