@@ -512,6 +512,11 @@ def _of(rig: Rig, kind: MessageKind) -> Callable[[CandumpFrame], bool]:
     return lambda f: not f.is_extended_id and f.arbitration_id == frame_id
 
 
+def _enabled(rig: Rig, frame: CandumpFrame) -> bool:
+    """STEER_CMD.STEER_ENABLE of a captured set-point."""
+    return _raw(rig, frame)["STEER_ENABLE"] == 1
+
+
 def _in_sequence(counters: list[int]) -> bool:
     return all((b - a) % 16 == 1 for a, b in itertools.pairwise(counters))
 
@@ -535,7 +540,7 @@ def test_engaged_setpoints_on_the_bus_decode_with_the_dbc(rig: Rig, candump: Sta
     dump = candump()
     rig.engage()
     steer = _of(rig, MessageKind.STEER_CMD)
-    frames = _wait_count(dump, lambda f: steer(f) and f.data[2] & 1 == 1, 20)
+    frames = _wait_count(dump, lambda f: steer(f) and _enabled(rig, f), 20)
     steer_frames = [f for f in dump.frames() if steer(f)]
     commands = _setpoints(rig, steer_frames)
     # one counter step per frame: the capture has every frame the daemon sent
@@ -742,7 +747,7 @@ def test_error_frames_reach_bus_health(rig: Rig, candump: StartCandump) -> None:
             and _raw(rig, f)["FAULT_CODE"] == FaultCode.CAN_BUS_OFF
         )
     )
-    dump.wait_for(lambda f: steer(f) and f.data[2] & 1 == 0)
+    dump.wait_for(lambda f: steer(f) and not _enabled(rig, f))
 
     # CAN_ERR_RESTARTED: error-active again; the fault clears, and the daemon is READY, not
     # ENGAGED
@@ -774,7 +779,7 @@ def test_link_down_while_engaged_faults_then_standby(
     rig.engage()
     dump = candump("-D")  # -D: candump keeps running while the interface is down
     steer = _of(rig, MessageKind.STEER_CMD)
-    _wait_count(dump, lambda f: steer(f) and f.data[2] & 1 == 1, 3)
+    _wait_count(dump, lambda f: steer(f) and _enabled(rig, f), 3)
     mark = rig.daemon.log.mark()
 
     vcan_link.set_down()
@@ -813,7 +818,7 @@ def test_link_down_while_engaged_faults_then_standby(
     frames = _wait_count(dump, steer, len(steer_frames) + round(2 * CONTROL_RATE))
     commands = _setpoints(rig, frames[len(steer_frames) :])
     assert not any(c.enable for c in commands)
-    enables = [bool(f.data[2] & 1) for f in frames]
+    enables = [_enabled(rig, f) for f in frames]
     # enabled until the link went down, disabled ever since: never enabled again by itself
     assert enables == sorted(enables, reverse=True), enables
     transitions = [
@@ -824,8 +829,8 @@ def test_link_down_while_engaged_faults_then_standby(
     assert rig.status()["mode"] in ("ready", "standby")
     # and an operator's engage is accepted again: the link is fully back
     rig.engage()
-    n = len([f for f in dump.frames() if steer(f) and f.data[2] & 1])
-    _wait_count(dump, lambda f: steer(f) and f.data[2] & 1 == 1, n + 3)
+    n = len([f for f in dump.frames() if steer(f) and _enabled(rig, f)])
+    _wait_count(dump, lambda f: steer(f) and _enabled(rig, f), n + 3)
     assert rig.daemon.alive()
     assert rig.sim.alive()
 
