@@ -82,6 +82,9 @@ from .conftest import (
     _raw_send,
 )
 
+# The module's first test also starts both processes (up to STARTUP s in a loaded guest)
+pytestmark = pytest.mark.timeout(600)
+
 REPO = Path(__file__).resolve().parents[2]
 DBC = REPO / "dbc" / "implementd.dbc"
 SPEED = 0.5  # m/s
