@@ -44,6 +44,8 @@ Commands:
     ``{"k_y", "k_theta", "kp", "kd"}``, ``geometry`` ``{"name", "description", "ts", "ty",
     "reach"}``, ``tool_error_source`` (formula | exact), ``path`` (null or ``{"name",
     "length", "s", "max_abs_curvature", "min_radius", "h5_ok"}``), ``counters`` (the core's),
+    ``can`` ``{"bus_state", "error_frames", "send_failed", "rejected": {reason: count}}``
+    (received frames rejected since start, per reason; error frames and send failures),
     ``requests`` (this handler's), ``tick_age`` (s since the last tick, null before the first),
     ``state`` ``{"file", "problem"}``.
 ``engage`` / ``disengage``
@@ -644,6 +646,7 @@ class ControlHandler:
             "tool_error_source": settings.tool_error.value,
             "path": _path_view(core),
             "counters": {str(k): int(v) for k, v in sorted(core.counters.items())},
+            "can": _can_view(core, now),
             "requests": {str(k): int(v) for k, v in sorted(self.counters.items())},
             "tick_age": now - decision.at if decision is not None else None,
             "state": {
@@ -941,3 +944,16 @@ def _geometry_effect(
     if law is LawName.LINE_SHIFT:
         return f"{jump}; the line shifts by -Ty = {-geometry.ty:+.3f} m and the law converges to it"
     return f"{jump}; the law steers the implement back onto the path"
+
+
+def _can_view(core: ControlCore, now: float) -> dict[str, object]:
+    """CAN health for operators: bus state and what was rejected, per reason."""
+    health = core.receiver.bus_health.snapshot(now)
+    return {
+        "bus_state": health.state.value,
+        "error_frames": int(health.counters.error_frames),
+        "send_failed": int(health.counters.send_failed),
+        "rejected": {
+            reason.value: int(count) for reason, count in core.receiver.rejections.items() if count
+        },
+    }

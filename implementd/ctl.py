@@ -356,6 +356,11 @@ def format_status(reply: Mapping[str, Any], *, compact: bool = False) -> str:
         f"path       {path_text}",
         f"tick age   {_num(reply.get('tick_age'), '.3f', 's')}",
     ]
+    can_view = _dict(reply.get("can"))
+    if can_view:
+        rejected = _dict(can_view.get("rejected"))
+        counts = ", ".join(f"{name} {count}" for name, count in sorted(rejected.items()))
+        lines.append(f"can        {can_view.get('bus_state', '?')}; rejected: {counts or 'none'}")
     state = _dict(reply.get("state"))
     if state.get("problem"):
         lines.append(f"state      {state['problem']}")

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from implementd.canproto import CanProtocol, RollingCounter, load_protocol
+from implementd.canproto import CanProtocol, MessageKind, RollingCounter, load_protocol
 from implementd.config import DaemonConfig, load_config
 from implementd.control import MAX_LINE_BYTES, ControlHandler, ErrorCode
 from implementd.errors import PathError
@@ -836,3 +836,21 @@ def test_audit_sees_every_change_accepted_or_not(tmp_path: FilePath) -> None:
     reply = world.ask(cmd="law", law="classical")
     assert reply["ok"]  # the change was made: a failing audit sink does not undo or hide it
     assert world.handler.counters["audit_failed"] == 1
+
+
+def test_status_reports_can_rejections_by_reason_and_bus_state(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    reply = world.ask(cmd="status")
+    assert reply["can"]["bus_state"] == "error-active"
+    assert reply["can"]["rejected"] == {}
+    # an unknown ID and a frame of the encoder's ID with the wrong length, as a flood would
+    encoder_id = world.core.protocol.frame_id(MessageKind.STEER_ANGLE_SENSOR)
+    world.frame(can.Message(arbitration_id=0x7AB, data=bytes(8), is_extended_id=False), world.now)
+    world.frame(
+        can.Message(arbitration_id=encoder_id, data=bytes(3), is_extended_id=False), world.now
+    )
+    world.frame(can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8)), world.now)
+    reply = world.ask(cmd="status")
+    assert reply["can"]["rejected"] == {"unknown_id": 1, "wrong_dlc": 1, "error_frame": 1}
+    assert reply["can"]["error_frames"] == 1
+    assert reply["can"]["bus_state"] == "bus-off"
