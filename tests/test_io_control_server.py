@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from structlog.testing import capture_logs
 from test_control import World, straight_path
 
 from implementd.core.path import Path as TrackPath
@@ -308,34 +309,96 @@ def test_a_line_just_under_the_limit_is_answered(tmp_path: Path, sock_dir: Path)
     run(main())
 
 
-def test_client_limit(tmp_path: Path, sock_dir: Path) -> None:
+def test_a_newcomer_evicts_the_client_idle_the_longest(tmp_path: Path, sock_dir: Path) -> None:
+    """max_clients idle connections never lock a newcomer out (issue 10 item 7): the one idle
+    the longest is told idle_timeout and closed, the newcomer is served at once."""
     world = World(tmp_path)
     path = sock_dir / "m.sock"
+    server = ControlServer(
+        world.handler, ControlServerSettings(path=path, max_clients=3), clock=time.monotonic
+    )
 
     async def main() -> None:
-        async with server_for(world, path, max_clients=2) as server:
-            clients = [await asyncio.open_unix_connection(str(path)) for _ in range(2)]
-            for reader, writer in clients:  # make sure both are being served
+        async with server:
+            clients = [await asyncio.open_unix_connection(str(path)) for _ in range(3)]
+            for reader, writer in clients:  # served, one after the other: idle since then
                 writer.write(b'{"cmd": "status"}\n')
                 assert (await read_reply(reader))["ok"]
-            reader, writer = await asyncio.open_unix_connection(str(path))
-            reply = await read_reply(reader)
-            assert reply["error"]["code"] == "too_many_clients"
-            await expect_eof(reader)
-            writer.close()
-            clients[0][1].close()
-            await expect_eof(clients[0][0])
-            for _ in range(100):
-                if server.clients < 2:
-                    break
                 await asyncio.sleep(0.01)
-            reader, writer = await asyncio.open_unix_connection(str(path))
-            writer.write(b'{"cmd": "status"}\n')
-            assert (await read_reply(reader))["ok"]
-            writer.close()
-            clients[1][1].close()
+            # the first becomes the most recently active: the second is now idle the longest
+            clients[0][1].write(b'{"cmd": "status"}\n')
+            assert (await read_reply(clients[0][0]))["ok"]
+            with capture_logs() as logs:
+                reader, writer = await asyncio.open_unix_connection(str(path))
+                writer.write(b'{"cmd": "disengage"}\n')
+                assert (await read_reply(reader))["ok"]
+                evicted = await read_reply(clients[1][0])
+                assert evicted["error"]["code"] == "idle_timeout"
+                assert "make room" in evicted["error"]["message"]
+                await expect_eof(clients[1][0])
+                for index in (0, 2):  # the others are still served
+                    clients[index][1].write(b'{"cmd": "status"}\n')
+                    assert (await read_reply(clients[index][0]))["ok"]
+            assert server.stats["evicted_idle"] == 1
+            assert server.clients == 3
+            crowded = [e for e in logs if e["event"] == "control_clients_crowded"]
+            assert [(e["evicted_idle"], e["refused_busy"]) for e in crowded] == [(1, 0)]
+            for _, w in [*clients, (reader, writer)]:
+                w.close()
 
     run(main())
+
+
+def test_only_busy_clients_make_a_newcomer_wait_and_refusals_are_summarised(
+    tmp_path: Path, sock_dir: Path
+) -> None:
+    """A client in the middle of a request (a path load) keeps its slot: newcomers get
+    too_many_clients, and 200 of them are logged as a summary, not as 200 warnings."""
+    world = World(tmp_path).ready()
+    started, release = threading.Event(), threading.Event()
+
+    def slow(file: str) -> TrackPath:
+        started.set()
+        assert release.wait(20.0)
+        return straight_path("slow")
+
+    world.loader = slow
+    path = sock_dir / "b.sock"
+    server = ControlServer(
+        world.handler,
+        ControlServerSettings(path=path, max_clients=1),
+        effects=world.runner,
+        clock=time.monotonic,
+    )
+
+    async def main() -> None:
+        async with server:
+            r1, w1 = await asyncio.open_unix_connection(str(path))
+            w1.write(b'{"id": 1, "cmd": "path", "file": "/fields/slow.csv"}\n')
+            await w1.drain()
+            while not started.is_set():
+                await asyncio.sleep(0.01)
+            for _ in range(200):
+                reader, writer = await asyncio.open_unix_connection(str(path))
+                reply = await read_reply(reader)
+                assert reply["error"]["code"] == "too_many_clients"
+                writer.close()
+            release.set()
+            assert (await read_reply(r1, timeout=20.0))["ok"]
+            w1.close()
+
+    try:
+        with capture_logs() as logs:
+            run(main())
+    finally:
+        release.set()
+    assert server.stats["refused_too_many"] == 200
+    crowded = [e for e in logs if e["event"] == "control_clients_crowded"]
+    # the first at once, the rest together (every 5 s, and what is left at the close)
+    assert 2 <= len(crowded) <= 4, crowded
+    assert crowded[0]["refused_busy"] == 1
+    assert sum(e["refused_busy"] for e in crowded) == 200
+
 
 
 def test_final_line_without_newline_is_answered(tmp_path: Path, sock_dir: Path) -> None:

@@ -23,8 +23,17 @@ event loop next to the control loop, so it must never hold the loop for long nor
   the client yields to the loop (``sleep(0)``), so a flood of buffered lines is interleaved with
   the control ticks rather than processed in one burst. Blank lines are ignored; a final line
   without a newline before EOF is still answered.
-* **Bounded clients**: beyond ``max_clients`` concurrent connections a newcomer gets
-  ``too_many_clients`` and is closed at once.
+* **Bounded clients, and room for an operator**: at most ``max_clients`` connections are
+  served at once. A newcomer beyond that does not wait for a silent client's ``idle_timeout``:
+  the client idle the longest (waiting for its next request line, a partial line included;
+  never one whose request is being handled) is told ``idle_timeout`` ("closed to make room")
+  and dropped, and the newcomer is served. Connecting is therefore enough to get a request
+  through (``ctl disengage``), however many idle connections someone holds: an idle client
+  cannot keep a slot against a newcomer, and the newcomer, the most recently active, is the
+  last to be dropped. Only when every slot is in the middle of a request does a newcomer get
+  ``too_many_clients`` and is closed at once. Evictions and refusals are logged as a
+  summary (the first at once, then at most one line per ``_CROWD_LOG_INTERVAL`` with the
+  counts since the last), never one line each.
 * Each line goes to ``handler.handle_line(line, clock())``; the reply is one line, or a
   :class:`~implementd.protocol.control.Pending` effect (a path to load, the state file to
   write). The effect runs off the loop (:class:`~implementd.io.effects.EffectRunner`: a
@@ -41,6 +50,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
+import math
 import os
 import stat
 import time
@@ -72,6 +82,58 @@ _PROBE_TIMEOUT = 1.0
 _LINGER_TOTAL = 1.0
 _LINGER_QUIET = 0.1
 _LINGER_MAX_BYTES = 16 * 1024 * 1024
+_CROWD_LOG_INTERVAL = 5.0  # s between summaries of evicted and refused clients
+
+
+@dataclass(slots=True)
+class _Client:
+    """A served connection: busy while a request of it is handled, else idle since ``since``."""
+
+    writer: asyncio.StreamWriter
+    since: float
+    busy: bool = False
+
+
+class _CrowdLog:
+    """Evicted and refused clients, logged as a rate-limited summary.
+
+    The first event of a quiet spell is logged at once; later ones are counted and logged
+    together ``_CROWD_LOG_INTERVAL`` after the last line (a timer on the loop, so a burst that
+    then stops is still reported).
+    """
+
+    def __init__(self, log: FilteringBoundLogger, clock: Callable[[], float]) -> None:
+        self._log = log
+        self._clock = clock
+        self._pending: Counter[str] = Counter()
+        self._logged_at = -math.inf
+        self._timer: asyncio.TimerHandle | None = None
+        self._clients = 0
+
+    def note(self, kind: str, clients: int) -> None:
+        self._pending[kind] += 1
+        self._clients = clients
+        wait = self._logged_at + _CROWD_LOG_INTERVAL - self._clock()
+        if wait <= 0.0:
+            self.flush()
+        elif self._timer is None:
+            self._timer = asyncio.get_running_loop().call_later(wait, self.flush)
+
+    def flush(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if not self._pending:
+            return
+        counts, self._pending = dict(self._pending), Counter()
+        self._logged_at = self._clock()
+        self._log.warning(
+            "control_clients_crowded",
+            evicted_idle=counts.get("evicted", 0),
+            refused_busy=counts.get("refused", 0),
+            clients=self._clients,
+            interval_s=_CROWD_LOG_INTERVAL,
+        )
 
 
 class LineHandler(Protocol):
@@ -134,8 +196,10 @@ class ControlServer:
         self.log: FilteringBoundLogger = logger or structlog.get_logger(__name__)
         self.stats: Counter[str] = Counter()
         self._server: asyncio.base_events.Server | None = None
-        self._tasks: set[asyncio.Task[object]] = set()
+        self._tasks: dict[asyncio.Task[object], _Client] = {}  # served, within max_clients
+        self._refusing: set[asyncio.Task[object]] = set()  # told too_many_clients, lingering
         self._identity: tuple[int, int] | None = None
+        self._crowd = _CrowdLog(self.log, clock)
 
     @property
     def path(self) -> Path:
@@ -229,11 +293,12 @@ class ControlServer:
         self._server = None
         if server is not None:
             server.close()
-        tasks = list(self._tasks)
+        tasks = [*self._tasks, *self._refusing]
         for task in tasks:
             task.cancel()
         if tasks:
             await asyncio.gather(*tasks, return_exceptions=True)
+        self._crowd.flush()
         if server is not None:
             with contextlib.suppress(Exception):
                 await server.wait_closed()
@@ -257,32 +322,59 @@ class ControlServer:
         if task is None:  # pragma: no cover - callbacks always run in a task
             writer.close()
             return
-        self._tasks.add(task)
+        client = _Client(writer, self.clock())
         self.stats["connections"] += 1
         try:
-            if len(self._tasks) > self.settings.max_clients:
+            if len(self._tasks) >= self.settings.max_clients and not self._evict_idlest():
                 self.stats["refused_too_many"] += 1
-                self.log.warning("control_client_refused", clients=len(self._tasks) - 1)
+                self._crowd.note("refused", len(self._tasks))
+                self._refusing.add(task)
                 await self._send(
                     writer,
                     error_line(
                         ErrorCode.TOO_MANY_CLIENTS,
-                        f"at most {self.settings.max_clients} control clients at once",
+                        f"all {self.settings.max_clients} control clients are in the middle "
+                        "of a request; try again",
                     ),
                 )
                 await self._linger(reader)
                 return
-            await self._serve(reader, writer)
+            self._tasks[task] = client
+            await self._serve(reader, client)
         except (ConnectionError, TimeoutError):
             self.stats["dropped"] += 1
         finally:
-            self._tasks.discard(task)
+            self._tasks.pop(task, None)
+            self._refusing.discard(task)
             writer.close()
 
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    def _evict_idlest(self) -> bool:
+        """Drop the client idle the longest to make room; False when every client is busy."""
+        idle = [(client.since, task) for task, client in self._tasks.items() if not client.busy]
+        if not idle:
+            return False
+        since, task = min(idle, key=lambda item: item[0])
+        client = self._tasks.pop(task)
+        self.stats["evicted_idle"] += 1
+        self._crowd.note("evicted", len(self._tasks) + 1)
+        if not client.writer.is_closing():
+            # Buffered by the transport and sent before the close in the task's finally.
+            client.writer.write(
+                error_line(
+                    ErrorCode.IDLE_TIMEOUT,
+                    f"closed to make room for another client (idle {self.clock() - since:.1f} s,"
+                    f" the longest of {self.settings.max_clients})",
+                )
+            )
+        task.cancel()
+        return True
+
+    async def _serve(self, reader: asyncio.StreamReader, client: _Client) -> None:
         settings = self.settings
+        writer = client.writer
         while True:
             final = False
+            client.busy, client.since = False, self.clock()
             try:
                 async with asyncio.timeout(settings.idle_timeout):
                     line = await reader.readuntil(b"\n")
@@ -311,6 +403,7 @@ class ControlServer:
             except asyncio.IncompleteReadError as eof:
                 line, final = eof.partial, True
             if line.strip():
+                client.busy = True
                 self.stats["requests"] += 1
                 await self._send(writer, await self._handle(line))
             if final:
