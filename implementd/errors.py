@@ -19,6 +19,7 @@ third-party library) re-raise with ``raise ... from err`` so the cause stays att
     +-- TelemetryError (ValueError)     a telemetry file that does not read
     +-- UsageError (ValueError)         command-line arguments that make no request
     +-- CtlError (OSError)              the daemon cannot be reached, or its reply not understood
+    +-- InstanceLockedError (OSError)   another daemon holds the single-instance lock
 
 The command line prints any of them as one line (``implementd: error: ...``) and exits 2.
 """
@@ -32,6 +33,7 @@ __all__ = [
     "DbcError",
     "GeometryError",
     "ImplementdError",
+    "InstanceLockedError",
     "NmeaFormatError",
     "PathError",
     "ScenarioError",
@@ -109,3 +111,8 @@ class UsageError(ImplementdError, ValueError):
 
 class CtlError(ImplementdError, OSError):
     """The daemon could not be reached or its reply is not understood (exit 2)."""
+
+
+class InstanceLockedError(ImplementdError, OSError):
+    """Another ``implementd run`` holds the single-instance lock (exit 2, before any device
+    is opened)."""

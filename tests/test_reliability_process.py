@@ -28,7 +28,7 @@ import tempfile
 import time
 import tty
 from collections import Counter
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
 from typing import Any
@@ -92,6 +92,8 @@ class Wire:
     vehicle: Pty
     protocol: object
     setpoints: list[tuple[float, bool, float]] = field(default_factory=list)
+    # slcan commands written to the adapter (open "O", close "C", bit rate "S6"), with times
+    commands: list[tuple[float, str]] = field(default_factory=list)
     rejected: int = 0
     eof: float | None = None
     _pending: bytearray = field(default_factory=bytearray)
@@ -143,6 +145,8 @@ class Wire:
                     self.setpoints.append((now, reading.enable, reading.angle))
                 else:
                     self.rejected += 1
+            elif text and text[0] not in "tTrR":
+                self.commands.append((now, text))
         with contextlib.suppress(BlockingIOError, OSError):
             os.write(self.vehicle.master, data)
 
@@ -217,12 +221,21 @@ class Rig:
 
 
 @contextlib.asynccontextmanager
-async def rig(workdir: FilePath) -> AsyncIterator[Rig]:
-    """The daemon (child process, slcan) engaged on the live vehicle (this process)."""
+async def rig(
+    workdir: FilePath,
+    *,
+    before_can: Callable[[FilePath, FilePath], Awaitable[None]] | None = None,
+) -> AsyncIterator[Rig]:
+    """The daemon (child process, slcan) engaged on the live vehicle (this process).
+
+    ``before_can(socket, log)``: the daemon starts with its CAN port missing; once it answers on
+    its control socket this is awaited, and only then does the port appear.
+    """
     scenario = load_scenario(SCENARIO)
     run = scenario.runs[0]
     datum = scenario.path.datum or DEFAULT_DATUM
-    daemon_pty = Pty.open(workdir / "can-daemon")
+    can_link = workdir / "can-daemon"
+    daemon_pty = Pty.open(can_link if before_can is None else workdir / "can-daemon.later")
     vehicle_pty = Pty.open(workdir / "can-vehicle")
     wire = Wire(daemon_pty, vehicle_pty, None)
     loop = asyncio.get_running_loop()
@@ -246,7 +259,7 @@ async def rig(workdir: FilePath) -> AsyncIterator[Rig]:
         config,
         serial_link=workdir / "gnss-tty",
         can_interface="slcan",
-        can_channel=str(daemon_pty.link),
+        can_channel=str(can_link),
         path_file=path_file,
         scenario=scenario,
         run=run,
@@ -264,6 +277,10 @@ async def rig(workdir: FilePath) -> AsyncIterator[Rig]:
         # waits, not timing claims: how long a loaded machine takes to start
         up = await wait_for_status(socket, lambda s: True, STARTUP)
         assert up is not None, log.read_text()[-3000:]
+        if before_can is not None:
+            await before_can(socket, log)
+            daemon_pty.link.rename(can_link)  # the adapter appears
+            daemon_pty.link = can_link
         vehicle_task = asyncio.create_task(vehicle.run(duration=120.0))
         await vehicle.wait_ready()  # python-can's slcan sleeps 2 s after opening the port
         ready = await wait_for_status(socket, lambda s: s["mode"] == "ready", 20.0)

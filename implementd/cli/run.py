@@ -2,7 +2,12 @@
 
 Logging is configured once, here at the entry point (structlog; JSON lines off a terminal).
 The configuration is loaded before anything is opened: a bad key fails the start with one line
-naming it (exit 2). Exit status 1 when a daemon task failed, 0 after a clean stop (SIGTERM).
+naming it (exit 2). Then the single-instance lock (:mod:`implementd.io.instance_lock`) is taken,
+before any device is opened: a second daemon on the same control socket (or, without one, the
+same configuration file) exits 2 with one line naming the other's PID and the lock. SIGHUP is
+ignored until the daemon's loop handles it (a reload; it never stops the daemon), so one that
+arrives during start-up cannot kill it. Exit status 1 when a daemon task failed, 0 after a
+clean stop (SIGTERM, SIGINT, SIGQUIT).
 """
 
 from __future__ import annotations
@@ -28,15 +33,23 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 def run(args: argparse.Namespace) -> int:
     import asyncio
+    import contextlib
+    import signal
+
+    # Not the default action (terminate) while starting: the loop's handler reloads.
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
     from implementd.formats.config import load_config
     from implementd.io.daemon import Daemon, new_event_loop
+    from implementd.io.instance_lock import InstanceLock, lock_file_for
     from implementd.io.sd_notify import SdNotifier
     from implementd.logs import configure_logging
 
     configure_logging(json=args.json_logs, level=args.log_level)
     config = load_config(args.config)
+    lock = lock_file_for(config)
     with (
+        InstanceLock.acquire(*lock) if lock is not None else contextlib.nullcontext(),
         SdNotifier.from_environment() as notifier,
         asyncio.Runner(loop_factory=new_event_loop) as runner,
     ):

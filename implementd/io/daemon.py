@@ -17,8 +17,17 @@ Mode transitions are logged with their reasons as they happen; a summary (rates,
 rejections, deviations) at ``logging.summary_interval``; rejected CAN frames, per reason, at
 most once per ``LOG_SUMMARY_INTERVAL``.
 
-Stopping (SIGTERM, SIGINT, :meth:`Daemon.stop`) sends disabled set-points at the measured angle
-before the CAN bus is closed, so the ECU sees the controller let go rather than fall silent.
+Stopping (SIGTERM, SIGINT, SIGQUIT, :meth:`Daemon.stop`) sends STOPPING=1 and disabled
+set-points at the measured angle before the CAN bus is closed, so the ECU sees the controller
+let go rather than fall silent; the control socket file is removed. SIGHUP never stops the
+daemon: it reloads what can be reloaded safely (presets, ``[logging]``;
+:mod:`implementd.io.reload`) off the loop and names what would need a restart.
+
+Start-up order: the control socket first (the single-instance lock is taken before that, by the
+entry point), then CAN. A CAN link that cannot be opened at start (no slcan port yet, no
+SocketCAN interface yet) is a fault the daemon waits out like an unplugged GNSS receiver: it
+logs one warning, sends READY=1 all the same (systemd must not restart-loop on a missing
+adapter) and holds STANDBY, set-points disabled, while the recovery task retries with backoff.
 """
 
 from __future__ import annotations
@@ -35,6 +44,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import can
 import numpy as np
 import structlog
 from structlog.typing import FilteringBoundLogger
@@ -50,6 +60,7 @@ from implementd.io.control_server import ControlServer, ControlServerSettings
 from implementd.io.dbc_file import load_protocol
 from implementd.io.effects import EffectRunner
 from implementd.io.files import load_path
+from implementd.io.reload import plan_reload, read_for_reload
 from implementd.io.sd_notify import SdNotifier
 from implementd.io.serial_gnss import GnssSerialSource, SerialSettings
 from implementd.io.state_file import StateStore
@@ -211,6 +222,7 @@ class Daemon:
         self._ready_callbacks: list[Callable[[], None]] = []
         self._tick_callbacks: list[Callable[[Snapshot], None]] = []
         self._rejected_logged: dict[str, int] = {}
+        self._reload_task: asyncio.Task[None] | None = None
         # Telemetry at the control rate (the daemon's estimates), flushed off the loop.
         self.telemetry: TelemetryWriter | None = None
         if config.telemetry.file is not None:
@@ -243,6 +255,56 @@ class Daemon:
     def stop(self) -> None:
         self._stop.set()
 
+    def request_reload(self) -> None:
+        """SIGHUP: reload presets and ``[logging]`` off the loop (:mod:`implementd.io.reload`).
+
+        Refused with a log line, never fatal, while stopping, while a reload runs, or when the
+        configuration was not read from a file.
+        """
+        reason = (
+            "stopping"
+            if self._stop.is_set()
+            else "a reload is already running"
+            if self._reload_task is not None and not self._reload_task.done()
+            else "the configuration was not read from a file"
+            if self.config.source is None
+            else None
+        )
+        if reason is not None:
+            self.log.warning("reload_refused", reason=reason)
+            return
+        self._reload_task = asyncio.get_running_loop().create_task(self._reload(), name="reload")
+
+    async def _reload(self) -> None:
+        source = self.config.source
+        assert source is not None  # checked by request_reload
+        self.notifier.reloading(time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000)
+        try:
+            new, presets = await asyncio.to_thread(read_for_reload, source)
+        except Exception as err:  # ImplementdError, OSError: one line, keep what runs
+            self.log.error("reload_failed", file=str(source), error=str(err), kept="running")
+            self.notifier.ready(status=self._status_text())
+            return
+        plan = plan_reload(self.config, new, presets)
+        # Between two ticks (we are on the loop): the catalogue and the summary interval swap.
+        self.config = plan.config
+        self.presets = plan.presets
+        self.control.presets = plan.presets
+        if plan.needs_restart:
+            self.log.warning(
+                "reload_needs_restart",
+                sections=list(plan.needs_restart),
+                kept="running values; systemctl restart applies them",
+            )
+        self.log.info(
+            "reloaded",
+            file=str(source),
+            presets=len(plan.presets),
+            changed=list(plan.applied),
+            summary_interval=plan.config.summary_interval,
+        )
+        self.notifier.ready(status=self._status_text())
+
     def engage(self) -> dict[str, object]:
         result = self.core.request_engage(self.clock())
         self.log.info(
@@ -274,11 +336,22 @@ class Daemon:
         gc.freeze()
         loop = asyncio.get_running_loop()
         if install_signal_handlers:
-            for signum in (signal.SIGTERM, signal.SIGINT):
+            for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGQUIT):
                 loop.add_signal_handler(signum, self.stop)
-        await self.can.start()
+            loop.add_signal_handler(signal.SIGHUP, self.request_reload)
         if self.control_server is not None:
             await self.control_server.start()
+        try:
+            await self.can.start()
+        except can.CanInitializationError:
+            # Waited out like a missing serial port: _can_recovery_loop reopens with backoff.
+            self.log.warning(
+                "can_link_unavailable",
+                interface=self.config.can.interface,
+                channel=self.config.can.channel,
+                error=self.can.last_error,
+                action="holding STANDBY, retrying with backoff",
+            )
         self._tasks = [
             asyncio.create_task(self.gnss.run(), name="gnss"),
             asyncio.create_task(self._control_loop(), name="control"),
@@ -321,7 +394,8 @@ class Daemon:
         return (
             f"mode={self.core.mode.value} law={self.core.settings.law.value} "
             f"implement={self.core.settings.implement.name} "
-            f"gnss={'connected' if self.gnss.connected else 'waiting'}"
+            f"gnss={'connected' if self.gnss.connected else 'waiting'} "
+            f"can={'open' if self.can.is_open and not self.can.failed else 'waiting'}"
         )
 
     async def _shutdown(self) -> None:
@@ -336,9 +410,10 @@ class Daemon:
             for frame in self.core.let_go(self.clock()):
                 self.can.send(frame)
             await asyncio.sleep(1.0 / self.config.control.rate)
-        for task in self._tasks:
+        tasks = [*self._tasks, *([self._reload_task] if self._reload_task is not None else [])]
+        for task in tasks:
             task.cancel()
-        for task in self._tasks:
+        for task in tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await task
         # After the let-go frames: a state write already queued finishes (bounded wait).
@@ -410,6 +485,7 @@ class Daemon:
                 self.log.warning("can_link_reopening", error=self.can.last_error)
                 if await self.can.reopen():
                     self.log.info("can_link_reopened")
+                    self.notifier.status(self._status_text())
 
     def _log_rejections(self) -> None:
         rejected = self.core.counters().can_rejected

@@ -21,6 +21,8 @@ PID. Assignments used here:
   control loop can call it every tick and a hung loop stops them: after ``WatchdogSec=`` the
   manager kills the service (``WatchdogSignal=``, SIGABRT) and ``Restart=`` restarts it.
 * ``STOPPING=1``: shutdown has begun (SIGTERM handled, disabled set-points going out).
+* ``RELOADING=1`` with ``MONOTONIC_USEC=``: a reload (SIGHUP) has begun; the ``READY=1`` that
+  follows ends it (sd_notify(3); systemd >= 253 wants the CLOCK_MONOTONIC stamp with it).
 
 Behaviour: a no-op (every call returns False, nothing is logged per call) when
 ``NOTIFY_SOCKET`` is unset; likewise, after one warning, when it names something unsupported:
@@ -326,6 +328,11 @@ class SdNotifier:
         if sent:
             self._last_status = _clean_value(status)
         return sent
+
+    def reloading(self, monotonic_usec: int) -> bool:
+        """``RELOADING=1`` and ``MONOTONIC_USEC=`` (CLOCK_MONOTONIC in microseconds, the
+        caller's reading); a ``READY=1`` must follow when the reload is done."""
+        return self.notify("RELOADING=1", f"MONOTONIC_USEC={monotonic_usec}")
 
     def watchdog(self) -> bool:
         """One ``WATCHDOG=1`` now, unpaced; False when the watchdog is off."""
