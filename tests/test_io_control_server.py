@@ -400,7 +400,6 @@ def test_only_busy_clients_make_a_newcomer_wait_and_refusals_are_summarised(
     assert sum(e["refused_busy"] for e in crowded) == 200
 
 
-
 def test_final_line_without_newline_is_answered(tmp_path: Path, sock_dir: Path) -> None:
     world = World(tmp_path)
     path = sock_dir / "f.sock"

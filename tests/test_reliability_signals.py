@@ -162,7 +162,9 @@ def test_sighup_while_engaged_reloads_presets_and_keeps_steering(notify: NotifyS
     assert not out["socket"].exists(), "control socket file left behind"
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGQUIT])
+@pytest.mark.parametrize(
+    "signum", [signal.SIGTERM, signal.SIGINT, signal.SIGQUIT], ids=lambda s: s.name
+)
 def test_stop_signals_let_go_notify_and_remove_the_socket(
     notify: NotifySink, signum: signal.Signals
 ) -> None:

@@ -193,8 +193,10 @@ def test_path_socket_exact_datagrams(
     assert server.recv(4096) == b"STOPPING=1\n"
     assert notifier.notify("EXTEND_TIMEOUT_USEC=5000000") is True
     assert server.recv(4096) == b"EXTEND_TIMEOUT_USEC=5000000\n"
+    assert notifier.reloading(123456789) is True
+    assert server.recv(4096) == b"RELOADING=1\nMONOTONIC_USEC=123456789\n"
     assert _drain(server) == []
-    assert notifier.stats.sent == 6
+    assert notifier.stats.sent == 7
     assert notifier.stats.failed == 0
 
 

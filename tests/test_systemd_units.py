@@ -148,6 +148,9 @@ def test_service_notify_watchdog_restart(service: Entries) -> None:
     assert timespan(single(service, "Service", "RestartSec")) >= 1.0
     assert single(service, "Unit", "StartLimitIntervalSec") == "0"
     assert single(service, "Service", "KillSignal") == "SIGTERM"
+    # systemctl reload: SIGHUP, which the daemon turns into a reload (presets, [logging]),
+    # never a stop (tests/test_reliability_signals.py)
+    assert single(service, "Service", "ExecReload") == "kill -HUP $MAINPID"
     assert timespan(single(service, "Service", "TimeoutStopSec")) == pytest.approx(5.0)
     assert timespan(single(service, "Service", "TimeoutStartSec")) >= 10.0
     assert "PYTHONFAULTHANDLER=1" in words(service, "Service", "Environment")

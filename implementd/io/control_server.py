@@ -92,6 +92,7 @@ class _Client:
     writer: asyncio.StreamWriter
     since: float
     busy: bool = False
+    evicted: bool = False
 
 
 class _CrowdLog:
@@ -343,6 +344,10 @@ class ControlServer:
             await self._serve(reader, client)
         except (ConnectionError, TimeoutError):
             self.stats["dropped"] += 1
+        except asyncio.CancelledError:
+            # close(): the client ends here. Not re-raised: asyncio's stream callback would
+            # report each cancelled client task as an error in the log at every stop.
+            self.stats["closed_by_server"] += 1
         finally:
             self._tasks.pop(task, None)
             self._refusing.discard(task)
@@ -357,8 +362,11 @@ class ControlServer:
         client = self._tasks.pop(task)
         self.stats["evicted_idle"] += 1
         self._crowd.note("evicted", len(self._tasks) + 1)
+        client.evicted = True
         if not client.writer.is_closing():
-            # Buffered by the transport and sent before the close in the task's finally.
+            # The transport sends what is buffered, then closes; the client's task then sees
+            # EOF and returns without handling whatever partial line it had (not a cancel:
+            # asyncio's stream callback would report a cancelled client task as an error).
             client.writer.write(
                 error_line(
                     ErrorCode.IDLE_TIMEOUT,
@@ -366,7 +374,7 @@ class ControlServer:
                     f" the longest of {self.settings.max_clients})",
                 )
             )
-        task.cancel()
+            client.writer.close()
         return True
 
     async def _serve(self, reader: asyncio.StreamReader, client: _Client) -> None:
@@ -402,6 +410,8 @@ class ControlServer:
                 return
             except asyncio.IncompleteReadError as eof:
                 line, final = eof.partial, True
+            if client.evicted:
+                return
             if line.strip():
                 client.busy = True
                 self.stats["requests"] += 1
