@@ -16,6 +16,7 @@ import signal
 import socket
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path as FilePath
 from typing import Any
@@ -81,15 +82,20 @@ def events(log: FilePath, name: str) -> list[dict[str, Any]]:
     return found
 
 
-def let_go_checks(
-    frames: list[tuple[float, bool, float]], sent: float, behind: int = 1
-) -> tuple[int, int]:
-    """(enabled frames after the signal before the first disabled one, disabled ones after)."""
+def let_go_checks(frames: list[tuple[float, bool, float]], sent: float) -> tuple[int, int]:
+    """(enabled frames after the signal before the first disabled one, disabled ones after).
+
+    At most the tick under way goes out enabled; a loaded machine lets the daemon write several
+    frames before this process reads them (one read, one time stamp): as many as it ever did in
+    one read in the 1.5 s before the signal, a baseline of the same run, may precede it.
+    """
     after = [f for f in frames if f[0] >= sent]
     assert after, "no frame after the signal"
     first_off = next((i for i, f in enumerate(after) if not f[1]), None)
     assert first_off is not None, f"no disabled frame after the signal: {after[-5:]}"
     assert not any(enabled for _, enabled, _ in after[first_off:])
+    behind = max(Counter(t for t, _, _ in frames if sent - 1.5 <= t < sent).values(), default=1)
+    assert first_off <= max(1, behind), (after[:5], behind)
     return first_off, len(after) - first_off
 
 
