@@ -72,6 +72,35 @@ def notify(monkeypatch: pytest.MonkeyPatch) -> Iterator[NotifySink]:
     sink.close()
 
 
+def socketcan_config(
+    workdir: FilePath, sock: FilePath, channel: str, rate: float = 50.0
+) -> FilePath:
+    """A daemon configuration with no vehicle (no GNSS receiver, nothing on the bus) on a
+    SocketCAN ``channel``, its control socket at ``sock``."""
+    config = _state_config(workdir, workdir / "state.json", sock)
+    text, n = re.subn(
+        r'interface = "virtual"\nchannel = "[^"]*"',
+        f'interface = "socketcan"\nchannel = "{channel}"',
+        config.read_text(),
+    )
+    assert n == 1
+    config.write_text(text.replace("[control]\n", f"[control]\nrate = {rate}\n", 1))
+    return config
+
+
+async def cli(*args: str, stderr: int = asyncio.subprocess.PIPE) -> asyncio.subprocess.Process:
+    """``python -m implementd.cli ARGS`` with its output piped."""
+    return await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "implementd.cli",
+        *args,
+        stdin=asyncio.subprocess.DEVNULL,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=stderr,
+    )
+
+
 def events(log: FilePath, name: str) -> list[dict[str, Any]]:
     found = []
     for line in log.read_text(errors="replace").splitlines():
@@ -244,13 +273,7 @@ def test_socketcan_interface_missing_at_start_is_waited_out(notify: NotifySink) 
     appear later): the daemon starts, answers in STANDBY, sends READY=1, no traceback."""
     workdir = short_dir()
     sock = workdir / "control.sock"
-    config = _state_config(workdir, workdir / "state.json", sock)
-    text = config.read_text()
-    text, n = re.subn(r'interface = "virtual"\nchannel = "[^"]*"', "", text)
-    assert n == 1
-    config.write_text(
-        text.replace("[can]\n", '[can]\ninterface = "socketcan"\nchannel = "impdnone0"\n')
-    )
+    config = socketcan_config(workdir, sock, "impdnone0")
     log = workdir / "daemon.log"
 
     async def main() -> tuple[dict[str, Any] | None, int]:
@@ -291,17 +314,7 @@ def test_a_second_daemon_refuses_before_opening_the_can_port() -> None:
             r.wire.drain()
             opens_before = [c for _, c in r.wire.commands]
             began = time.monotonic()
-            second = await asyncio.create_subprocess_exec(
-                sys.executable,
-                "-m",
-                "implementd.cli",
-                "run",
-                "--config",
-                str(workdir / "implementd.toml"),
-                stdin=asyncio.subprocess.DEVNULL,
-                stdout=asyncio.subprocess.PIPE,
-                stderr=asyncio.subprocess.PIPE,
-            )
+            second = await cli("run", "--config", str(workdir / "implementd.toml"))
             _, err = await asyncio.wait_for(second.communicate(), STARTUP)
             await asyncio.sleep(1.5)  # the first daemon's receive must still work
             r.wire.drain()
@@ -355,16 +368,8 @@ def test_idle_connections_never_lock_the_operator_out() -> None:
                 held.append(writer)
             await asyncio.sleep(0.2)
             began = time.monotonic()
-            ctl = await asyncio.create_subprocess_exec(
-                sys.executable,
-                "-m",
-                "implementd.cli",
-                "ctl",
-                "--socket",
-                str(sock),
-                "disengage",
-                stdout=asyncio.subprocess.PIPE,
-                stderr=asyncio.subprocess.STDOUT,
+            ctl = await cli(
+                "ctl", "--socket", str(sock), "disengage", stderr=asyncio.subprocess.STDOUT
             )
             out, _ = await asyncio.wait_for(ctl.communicate(), STARTUP)
             took = time.monotonic() - began

@@ -32,24 +32,15 @@ pytestmark = pytest.mark.timeout(600 * SCALE)
 def test_interface_that_appears_after_start_is_opened(
     vcan_link: VcanLink, candump: StartCandump
 ) -> None:
+    # imported here, not at collection: the host-side suite's helpers pull in the simulator,
+    # which takes long to import in the guest
+    from test_reliability_signals import socketcan_config
+
     channel = vcan_link.name
     vcan_link.delete()
     workdir = Path(tempfile.mkdtemp(prefix="impd-vs-"))
     socket_path = workdir / "ctl.sock"
-    config = workdir / "implementd.toml"
-    config.write_text(
-        f"""
-[gnss]
-port = "{workdir / "no-receiver"}"
-[can]
-interface = "socketcan"
-channel = "{channel}"
-dbc = "{DBC}"
-[control]
-rate = 10.0
-socket = "{socket_path}"
-"""
-    )
+    config = socketcan_config(workdir, socket_path, channel, rate=10.0)
     daemon = Child.spawn(
         "daemon",
         [sys.executable, "-m", "implementd.cli", "run", "--config", str(config), "--json-logs"],
