@@ -14,9 +14,40 @@ import sys
 
 import structlog
 
+from implementd.formats.config import LOG_LEVELS
 
-def configure_logging(*, json: bool | None = None, level: str = "info") -> None:
-    """Configure structlog for this process; ``json=None`` picks JSON unless stdout is a tty."""
+
+class LogLevel:
+    """The level below which events are dropped, a processor of the chain; :meth:`set` switches
+    it at run time (a SIGHUP reload of ``[logging] level``) without configuring structlog again:
+    the daemon's loggers are cached on first use and would not see a new configuration."""
+
+    def __init__(self, name: str) -> None:
+        self._threshold = 0
+        self.name = ""
+        self.set(name)
+
+    def set(self, name: str) -> None:
+        if name not in LOG_LEVELS:
+            raise ValueError(f"log level must be one of {', '.join(LOG_LEVELS)}, got {name!r}")
+        self.name = name
+        self._threshold = logging.getLevelNamesMapping()[name.upper()]
+
+    def __call__(
+        self, logger: object, method_name: str, event_dict: structlog.typing.EventDict
+    ) -> structlog.typing.EventDict:
+        # after add_log_level: "warn" is "warning", "exception" is "error"
+        level = logging.getLevelNamesMapping().get(str(event_dict.get("level", "")).upper(), 0)
+        if level < self._threshold:
+            raise structlog.DropEvent
+        return event_dict
+
+
+def configure_logging(*, json: bool | None = None, level: str = "info") -> LogLevel:
+    """Configure structlog for this process; ``json=None`` picks JSON unless stdout is a tty.
+
+    Returns the level switch (the entry point may change the level later, e.g. on SIGHUP)."""
+    switch = LogLevel(level)
     if json is None:
         json = bool(os.environ.get("JOURNAL_STREAM")) or not sys.stdout.isatty()
     renderer: structlog.typing.Processor = (
@@ -28,14 +59,15 @@ def configure_logging(*, json: bool | None = None, level: str = "info") -> None:
         processors=[
             structlog.contextvars.merge_contextvars,
             structlog.processors.add_log_level,
+            switch,
             structlog.processors.TimeStamper(fmt="iso", utc=True),
             structlog.processors.StackInfoRenderer(),
             structlog.processors.format_exc_info,
             renderer,
         ],
-        wrapper_class=structlog.make_filtering_bound_logger(
-            logging.getLevelNamesMapping()[level.upper()]
-        ),
+        # debug and up reach the chain; the switch above drops what is below its level
+        wrapper_class=structlog.make_filtering_bound_logger(logging.DEBUG),
         logger_factory=structlog.PrintLoggerFactory(file=sys.stdout),
         cache_logger_on_first_use=True,
     )
+    return switch

@@ -19,7 +19,7 @@ import time
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path as FilePath
-from typing import Any
+from typing import IO, Any
 
 import pytest
 from test_reliability_process import (
@@ -88,15 +88,19 @@ def socketcan_config(
     return config
 
 
-async def cli(*args: str, stderr: int = asyncio.subprocess.PIPE) -> asyncio.subprocess.Process:
-    """``python -m implementd.cli ARGS`` with its output piped."""
+async def cli(
+    *args: str,
+    stdout: int | IO[bytes] = asyncio.subprocess.PIPE,
+    stderr: int = asyncio.subprocess.PIPE,
+) -> asyncio.subprocess.Process:
+    """``python -m implementd.cli ARGS``, its output piped (or to the file given)."""
     return await asyncio.create_subprocess_exec(
         sys.executable,
         "-m",
         "implementd.cli",
         *args,
         stdin=asyncio.subprocess.DEVNULL,
-        stdout=asyncio.subprocess.PIPE,
+        stdout=stdout,
         stderr=stderr,
     )
 
@@ -228,6 +232,46 @@ def test_stop_signals_let_go_notify_and_remove_the_socket(
     assert notify.times("READY"), notify.messages
     assert [t for t in notify.times("STOPPING") if t >= sent], notify.messages
     assert not sock.exists(), "control socket file left behind"
+
+
+def test_sighup_switches_the_log_level_without_a_restart() -> None:
+    """``[logging] level`` is re-read on SIGHUP (no --log-level on the command line): a daemon
+    started at warning logs no info line; after the file says info and a SIGHUP, it does."""
+    workdir = short_dir()
+    sock = workdir / "control.sock"
+    config = _state_config(workdir, workdir / "state.json", sock)
+    text = config.read_text()
+    config.write_text(text + '\n[logging]\nlevel = "warning"\nsummary_interval = 0.5\n')
+    log = workdir / "daemon.log"
+
+    async def main() -> tuple[int, int, int]:
+        with log.open("wb") as out:
+            process = await cli("run", "--config", str(config), stdout=out, stderr=out.fileno())
+        try:
+            assert await wait_for_status(sock, lambda s: True, STARTUP) is not None
+            await asyncio.sleep(1.5)  # three summaries' time: none at warning
+            before = len(events(log, "summary"))
+            config.write_text(text + '\n[logging]\nlevel = "info"\nsummary_interval = 0.5\n')
+            process.send_signal(signal.SIGHUP)
+            deadline = time.monotonic() + 20.0
+            while not events(log, "summary") and time.monotonic() < deadline:
+                await asyncio.sleep(0.1)
+            assert process.returncode is None, "the daemon died of SIGHUP"
+            after = len(events(log, "summary"))
+            reloaded = len(events(log, "reloaded"))
+            process.send_signal(signal.SIGTERM)
+            assert await asyncio.wait_for(process.wait(), 10.0) == 0
+            return before, after, reloaded
+        finally:
+            if process.returncode is None:
+                process.kill()
+                await process.wait()
+
+    before, after, reloaded = asyncio.run(main())
+    print(f"observed: info summaries before the reload {before}, after {after}")
+    assert before == 0
+    assert after >= 1, log.read_text()[-2000:]
+    assert reloaded == 1
 
 
 # -- start-up --------------------------------------------------------------------------------------

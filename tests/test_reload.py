@@ -8,10 +8,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import pytest
+import structlog
 
 from implementd.core.geometry import ImplementGeometry
 from implementd.formats.config import DaemonConfig
 from implementd.io.reload import plan_reload, read_for_reload
+from implementd.logs import LogLevel
 
 HOE = {"hoe": ImplementGeometry(ts=-1.0, ty=0.0, name="hoe")}
 
@@ -62,3 +64,30 @@ def test_read_for_reload_raises_what_the_loader_raises(
     config.source.write_text(text.replace("rate = 50.0", 'rate = "fast"'))
     with pytest.raises(ValueError, match=r"control\.rate"):
         read_for_reload(config.source)
+
+
+def test_the_log_level_switch_drops_below_its_level() -> None:
+    switch = LogLevel("warning")
+    for level, kept in (("debug", False), ("info", False), ("warning", True), ("error", True)):
+        event = {"event": "x", "level": level}
+        if kept:
+            assert switch(None, level, event) is event
+        else:
+            with pytest.raises(structlog.DropEvent):
+                switch(None, level, event)
+    switch.set("debug")
+    assert switch(None, "debug", {"event": "x", "level": "debug"})
+    with pytest.raises(ValueError, match="verbose"):
+        switch.set("verbose")
+    assert switch.name == "debug"
+
+
+def test_logging_level_is_read_and_reloadable(
+    make_daemon_config: Callable[..., DaemonConfig],
+) -> None:
+    running = make_daemon_config()
+    assert running.log_level is None
+    new = make_daemon_config(extra='[logging]\nlevel = "debug"\n')
+    plan = plan_reload(running, new, {})
+    assert plan.applied == ("log_level",)
+    assert plan.config.log_level == "debug"

@@ -19,7 +19,9 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
     parser = subparsers.add_parser("run", help="run the steering daemon")
     parser.add_argument("--config", required=True, help="daemon configuration TOML")
     parser.add_argument(
-        "--log-level", default="info", choices=("debug", "info", "warning", "error")
+        "--log-level",
+        choices=("debug", "info", "warning", "error"),
+        help="overrides [logging] level, also across reloads (default: the file's, else info)",
     )
     logs = parser.add_mutually_exclusive_group()
     logs.add_argument(
@@ -39,14 +41,20 @@ def run(args: argparse.Namespace) -> int:
     # Not the default action (terminate) while starting: the loop's handler reloads.
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
-    from implementd.formats.config import load_config
+    from implementd.formats.config import DaemonConfig, load_config
     from implementd.io.daemon import Daemon, new_event_loop
     from implementd.io.instance_lock import InstanceLock, lock_file_for
     from implementd.io.sd_notify import SdNotifier
     from implementd.logs import configure_logging
 
-    configure_logging(json=args.json_logs, level=args.log_level)
+    level = configure_logging(json=args.json_logs, level=args.log_level or "info")
     config = load_config(args.config)
+
+    def apply_level(config: DaemonConfig) -> None:
+        if args.log_level is None:
+            level.set(config.log_level or "info")
+
+    apply_level(config)
     lock = lock_file_for(config)
     with (
         InstanceLock.acquire(*lock) if lock is not None else contextlib.nullcontext(),
@@ -54,5 +62,6 @@ def run(args: argparse.Namespace) -> int:
         asyncio.Runner(loop_factory=new_event_loop) as runner,
     ):
         daemon = Daemon(config, notifier=notifier)
+        daemon.on_reload(apply_level)
         runner.run(daemon.run(install_signal_handlers=True))
     return 1 if daemon.failed_task is not None else 0

@@ -40,6 +40,7 @@ from implementd.protocol.isobus import GUIDANCE_PERIOD, IsobusSettings, Name
 VEHICLE_PROTOCOLS = ("dbc", "isobus")
 STANDARD_BAUDRATES = (4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
 LAW_NAMES = tuple(law.value for law in LawName)
+LOG_LEVELS = ("debug", "info", "warning", "error")  # [logging] level
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,6 +126,7 @@ class DaemonConfig:
     path: PathConfig
     supervisor: SupervisorThresholds
     summary_interval: float = 1.0
+    log_level: str | None = None  # [logging] level; None: the command line's (info)
     control_socket: SocketConfig = field(default_factory=SocketConfig)
     presets_dir: Path | None = None
     state_file: Path | None = None
@@ -299,6 +301,7 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
     sliding = parse_sliding(root.table("sliding"), vehicle.wheelbase) if "sliding" in root else None
     lt = root.table("logging")
     summary = lt.number("summary_interval", 1.0, low=0.1, high=3600.0, unit="s")
+    log_level = lt.string("level", choices=LOG_LEVELS) if "level" in lt else None
     lt.finish()
     return DaemonConfig(
         sliding=sliding,
@@ -311,6 +314,7 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
         path=path,
         supervisor=supervisor,
         summary_interval=summary,
+        log_level=log_level,
         control_socket=control_socket,
         presets_dir=presets_dir if presets_dir.is_dir() else None,
         state_file=state_file,

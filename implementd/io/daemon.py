@@ -223,6 +223,7 @@ class Daemon:
         self._tick_callbacks: list[Callable[[Snapshot], None]] = []
         self._rejected_logged: dict[str, int] = {}
         self._reload_task: asyncio.Task[None] | None = None
+        self._reload_callbacks: list[Callable[[DaemonConfig], None]] = []
         # Telemetry at the control rate (the daemon's estimates), flushed off the loop.
         self.telemetry: TelemetryWriter | None = None
         if config.telemetry.file is not None:
@@ -247,6 +248,11 @@ class Daemon:
 
     def on_ready(self, callback: Callable[[], None]) -> None:
         self._ready_callbacks.append(callback)
+
+    def on_reload(self, callback: Callable[[DaemonConfig], None]) -> None:
+        """Called on the loop with the configuration after a SIGHUP reload was applied (the
+        entry point switches the log level)."""
+        self._reload_callbacks.append(callback)
 
     def on_tick(self, callback: Callable[[Snapshot], None]) -> None:
         """Called after each tick's frame was handed to the bus (telemetry, watchdog, tests)."""
@@ -290,6 +296,8 @@ class Daemon:
         self.config = plan.config
         self.presets = plan.presets
         self.control.presets = plan.presets
+        for callback in self._reload_callbacks:
+            callback(plan.config)
         if plan.needs_restart:
             self.log.warning(
                 "reload_needs_restart",
@@ -302,6 +310,7 @@ class Daemon:
             presets=len(plan.presets),
             changed=list(plan.applied),
             summary_interval=plan.config.summary_interval,
+            log_level=plan.config.log_level,
         )
         self.notifier.ready(status=self._status_text())
 

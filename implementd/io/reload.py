@@ -8,7 +8,9 @@ running, field by field of :class:`~implementd.formats.config.DaemonConfig`:
 
 * **Applied**: the preset catalogue (``[implement] presets_dir`` and its files: what ``ctl
   geometry list`` / ``use`` offer; the geometry in use is not changed by a reload) and
-  ``[logging]`` (``summary_interval``). Neither touches the control loop's settings, so a
+  ``[logging]`` (``summary_interval``, and ``level``, which the entry point applies through its
+  :meth:`~implementd.io.daemon.Daemon.on_reload` callback unless ``--log-level`` was given).
+  Neither touches the control loop's settings, so a
   reload is safe while engaged.
 * **Refused, named**: everything else (devices, rate, law, gains, geometry, thresholds,
   socket, state, telemetry): swapping a device or a loop setting under a running controller is
@@ -35,7 +37,7 @@ from implementd.formats.presets import load_presets
 __all__ = ["RELOADABLE", "Reload", "plan_reload", "read_for_reload"]
 
 # DaemonConfig fields a reload applies; ``source`` is the file itself.
-RELOADABLE = frozenset({"summary_interval", "presets_dir", "source"})
+RELOADABLE = frozenset({"summary_interval", "log_level", "presets_dir", "source"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +72,9 @@ def plan_reload(
             continue
         (applied if item.name in RELOADABLE else needs_restart).append(item.name)
     config = dataclasses.replace(
-        running, summary_interval=new.summary_interval, presets_dir=new.presets_dir
+        running,
+        summary_interval=new.summary_interval,
+        log_level=new.log_level,
+        presets_dir=new.presets_dir,
     )
     return Reload(config, dict(presets), tuple(needs_restart), tuple(applied))
