@@ -236,7 +236,8 @@ def test_stop_signals_let_go_notify_and_remove_the_socket(
 
 def test_sighup_switches_the_log_level_without_a_restart() -> None:
     """``[logging] level`` is re-read on SIGHUP (no --log-level on the command line): a daemon
-    started at warning logs no info line; after the file says info and a SIGHUP, it does."""
+    started at warning logs no info line; after the file says info and a SIGHUP, it does. A
+    file that does not load on SIGHUP is one ``reload_failed`` line, and nothing changes."""
     workdir = short_dir()
     sock = workdir / "control.sock"
     config = _state_config(workdir, workdir / "state.json", sock)
@@ -251,6 +252,16 @@ def test_sighup_switches_the_log_level_without_a_restart() -> None:
             assert await wait_for_status(sock, lambda s: True, STARTUP) is not None
             await asyncio.sleep(1.5)  # three summaries' time: none at warning
             before = len(events(log, "summary"))
+            # a file that no longer loads changes nothing: one line naming the key
+            config.write_text(text + '\n[logging]\nlevel = "loud"\n')
+            process.send_signal(signal.SIGHUP)
+            deadline = time.monotonic() + 20.0
+            while not events(log, "reload_failed") and time.monotonic() < deadline:
+                await asyncio.sleep(0.1)
+            failed = events(log, "reload_failed")
+            assert len(failed) == 1, log.read_text()[-2000:]
+            assert "logging.level" in failed[0]["error"]
+            assert process.returncode is None
             config.write_text(text + '\n[logging]\nlevel = "info"\nsummary_interval = 0.5\n')
             process.send_signal(signal.SIGHUP)
             deadline = time.monotonic() + 20.0
