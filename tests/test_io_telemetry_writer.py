@@ -14,6 +14,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Awaitable, Callable
+from dataclasses import replace
 from pathlib import Path as FilePath
 from typing import Any
 
@@ -27,10 +28,12 @@ from implementd.core.connection import Connection, Snapshot
 from implementd.core.estimation import Pose2D
 from implementd.core.geodesy import Datum
 from implementd.core.geometry import tool_point
+from implementd.core.laws import LawName
 from implementd.core.path import MatchStatus, Path, PathTracker
 from implementd.core.supervisor import Fault, Mode
 from implementd.errors import ConfigError
 from implementd.formats.config import DaemonConfig, load_config
+from implementd.formats.audit import LAW_HEADER
 from implementd.formats.figures import write_report
 from implementd.formats.telemetry import TELEMETRY_HEADER, TelemetryRow, meta_path, read_telemetry
 from implementd.io.dbc_file import load_protocol
@@ -605,12 +608,22 @@ def test_a_line_cut_by_a_crash_is_dropped_on_reading(tmp_path: FilePath) -> None
 # ---- the daemon's core in closed loop, and the report -------------------------------------------
 
 
-def closed_loop(tmp_path: FilePath) -> tuple[FilePath, list[TelemetryRow]]:
+def closed_loop(
+    tmp_path: FilePath,
+    *,
+    during: Callable[[Connection, float], None] | None = None,
+    law: str | None = None,
+) -> tuple[FilePath, list[TelemetryRow]]:
     """A Connection steering the simulated vehicle through real NMEA bytes and CAN frames (no
     clock, no sockets), its ticks taped into a TelemetryWriter; returns the daemon's file and
-    the ground-truth rows of the same ticks (as the simulator computes them)."""
+    the ground-truth rows of the same ticks (as the simulator computes them).
+
+    ``during(core, t)`` is called between ticks (operator changes); ``law`` replaces the
+    scenario's first run's law."""
     scenario = load_scenario(SCENARIO)
     run_spec = scenario.runs[0]
+    if law is not None:
+        run_spec = replace(run_spec, law=LawName(law))
     path_file = tmp_path / "path.csv"
     write_path_csv(scenario.path, path_file, DATUM)
     config_file = tmp_path / "implementd.toml"
@@ -651,6 +664,8 @@ def closed_loop(tmp_path: FilePath) -> tuple[FilePath, list[TelemetryRow]]:
         nonlocal counter
         for tick in range(int(40.0 / period)):
             t = tick * period
+            if during is not None:
+                during(core, t)
             if tick % gnss_every == 0:
                 sample = vehicle.measure_gnss()
                 data = epoch_sentences(
@@ -760,6 +775,7 @@ def test_daemon_file_header_extends_the_simulators(tmp_path: FilePath) -> None:
         "beta_rear",
         "beta_front",
         "compensation",
+        *LAW_HEADER,
     )
     file = tmp_path / "t.csv"
 

@@ -29,6 +29,7 @@ SUBCOMMANDS: tuple[str, ...] = (
     "sim",
     "demo",
     "report",
+    "audit",
     "paper",
 )
 

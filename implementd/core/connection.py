@@ -165,6 +165,11 @@ class Snapshot:
     beta_front: float | None = None
     sliding_state: str = "idle"
     compensation: str = "off"
+    # For the telemetry's law columns and sidecar (references, not copies; not in as_dict):
+    # the settings in force, the controller's result (the law's inputs and outputs), the path.
+    settings: ControlSettings | None = None
+    law_tick: TickResult | None = None
+    path: Path | None = None
 
     @property
     def reasons(self) -> tuple[str, ...]:
@@ -186,7 +191,9 @@ class Snapshot:
         return out
 
 
-_SNAPSHOT_FIELDS: Final = tuple(f.name for f in fields(Snapshot))
+_SNAPSHOT_FIELDS: Final = tuple(
+    f.name for f in fields(Snapshot) if f.name not in ("settings", "law_tick", "path")
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -627,6 +634,9 @@ class Connection:
             beta_front=slip.beta_front if slip.state.value != "idle" else None,
             sliding_state=slip.state.value,
             compensation=(result.compensation.value if result is not None else "off"),
+            settings=settings,
+            law_tick=result,
+            path=controller.path if controller is not None else None,
         )
         self._last = snapshot
         return snapshot

@@ -93,6 +93,9 @@ class TickResult:
     command: SteeringCommand | None
     sliding: SlidingAngles | None = None  # the sliding angles the law compensated (None: plain)
     compensation: Compensation = Compensation.OFF
+    # What the law was called with besides ``deviation`` (for the telemetry's audit columns).
+    measurement: Measurement | None = None
+    preview: CurvaturePreview | None = None
 
     @property
     def tool_lateral(self) -> float | None:
@@ -221,32 +224,56 @@ class Controller:
                 measurement,
                 preview,
             )
-        elif settings.law is LawName.PREDICTIVE:
-            # The predictive law carries the extended model itself (beta_R, beta_F inputs).
-            slip = None if angles is None else Sliding(beta_r=angles.rear, beta_f=angles.front)
-            command = predictive(
-                deviation,
-                self._geometry,
-                settings.predictive,
-                settings.limits,
-                measurement,
-                preview,
-                sliding=slip,
-            )
         else:
-            command = compute_command_sliding(
-                settings.law,
-                deviation,
-                self._geometry,
-                settings.gains,
-                settings.limits,
-                measurement,
-                angles,
+            command = evaluate_law(
+                settings, self._geometry, deviation, measurement, preview, angles
             )
         self._last_request = command.angle
         if settings.law is LawName.MPC:
-            return TickResult(match, tool_match, deviation, command)
-        return TickResult(match, tool_match, deviation, command, angles, compensation)
+            return TickResult(
+                match, tool_match, deviation, command, measurement=measurement, preview=preview
+            )
+        return TickResult(
+            match, tool_match, deviation, command, angles, compensation, measurement, preview
+        )
+
+
+def evaluate_law(
+    settings: ControlSettings,
+    geometry: ControlGeometry,
+    deviation: Deviation,
+    measurement: Measurement,
+    preview: CurvaturePreview | None,
+    sliding: SlidingAngles | None,
+) -> SteeringCommand:
+    """One stateless law evaluation, as :meth:`Controller.tick` makes it (``mpc`` excepted).
+
+    Pure: the same inputs give the same command bit for bit, which is what ``implementd
+    audit`` relies on to recompute every logged command (:mod:`implementd.core.audit`).
+    ``geometry`` is ``settings.geometry`` (passed in so a tick does not build it again);
+    ``sliding`` the angles the law compensates (None: plain form).
+    """
+    if settings.law is LawName.PREDICTIVE:
+        # The predictive law carries the extended model itself (beta_R, beta_F inputs).
+        slip = None if sliding is None else Sliding(beta_r=sliding.rear, beta_f=sliding.front)
+        return predictive(
+            deviation,
+            geometry,
+            settings.predictive,
+            settings.limits,
+            measurement,
+            preview,
+            sliding=slip,
+        )
+    return compute_command_sliding(
+        settings.law,
+        deviation,
+        geometry,
+        settings.gains,
+        settings.limits,
+        measurement,
+        sliding,
+    )
 
 
 def finite_or_none(value: float | None) -> float | None:

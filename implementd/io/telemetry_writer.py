@@ -63,8 +63,11 @@ import structlog
 from structlog.typing import FilteringBoundLogger
 
 from implementd.core.connection import Snapshot
+from implementd.core.controller import ControlSettings
+from implementd.core.path import Path as TrackPath
 from implementd.core.supervisor import Fault
 from implementd.errors import ConfigError
+from implementd.formats.audit import LAW_HEADER, LawColumns, path_fields, settings_fields
 from implementd.formats.telemetry import TELEMETRY_HEADER, TelemetryRow, meta_path
 
 __all__ = [
@@ -84,6 +87,7 @@ DAEMON_TELEMETRY_HEADER: tuple[str, ...] = (
     "beta_rear",
     "beta_front",
     "compensation",
+    *LAW_HEADER,
 )
 
 ESTIMATES_NOTE = (
@@ -93,6 +97,7 @@ ESTIMATES_NOTE = (
 
 _MIN_MAX_BYTES = 512
 _NAN = math.nan
+_NO_LAW_COLUMNS = "," * (len(LAW_HEADER) - 1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -153,16 +158,24 @@ def sliding_columns(snap: Snapshot) -> tuple[str, str, str]:
 
 
 def format_line(
-    row: TelemetryRow, mode: str, fault: str, sliding: tuple[str, str, str] = ("", "", "")
+    row: TelemetryRow,
+    mode: str,
+    fault: str,
+    sliding: tuple[str, str, str] = ("", "", ""),
+    law: str = _NO_LAW_COLUMNS,
 ) -> str:
-    """The CSV line (with its newline) for :data:`DAEMON_TELEMETRY_HEADER`; NaN -> empty."""
+    """The CSV line (with its newline) for :data:`DAEMON_TELEMETRY_HEADER`; NaN -> empty.
+
+    ``law`` is the row's law columns as :class:`~implementd.formats.audit.LawColumns` formats
+    them (no field there needs quoting); by default all empty.
+    """
     fields = [
         "" if isinstance(value, float) and not math.isfinite(value) else text
         for value, text in zip(astuple(row), row.as_csv(), strict=True)
     ]
     buffer = io.StringIO()
-    csv.writer(buffer, lineterminator="\n").writerow([*fields, mode, fault, *sliding])
-    return buffer.getvalue()
+    csv.writer(buffer, lineterminator=",").writerow([*fields, mode, fault, *sliding])
+    return f"{buffer.getvalue()}{law}\n"
 
 
 def _header_bytes() -> bytes:
@@ -229,7 +242,10 @@ class TelemetryWriter:
         self._backups = backups
         self._flush_interval = float(flush_interval)
         self._clock = clock
-        self._meta = dict(meta) if meta is not None else None
+        # Replaced, never mutated, on the loop (record_change); the worker writes the sidecar
+        # whenever the value it last wrote is not the current one.
+        self._meta: dict[str, Any] | None = dict(meta) if meta is not None else None
+        self._meta_written: dict[str, Any] | None = None
         self._log: FilteringBoundLogger = (
             logger if logger is not None else structlog.get_logger(__name__)
         )
@@ -291,6 +307,7 @@ class TelemetryWriter:
         fault: str,
         now: float,
         sliding: tuple[str, str, str] = ("", "", ""),
+        law: str = _NO_LAW_COLUMNS,
     ) -> None:
         """Queue one row; never blocks, never raises for a full queue (the oldest row goes)."""
         if not self._accepting:
@@ -298,9 +315,26 @@ class TelemetryWriter:
             return
         if len(self._pending) == self._pending.maxlen:
             self._rows_dropped += 1
-        self._pending.append(format_line(row, mode, fault, sliding))
+        self._pending.append(format_line(row, mode, fault, sliding, law))
         self._rows_queued += 1
         if now >= self._next_flush_at:
+            self._wake.set()
+
+    def record_change(self, t: float, values: Mapping[str, Any]) -> None:
+        """Add a run-time change (``t`` as in the rows' ``t`` column) to the sidecar's
+        ``changes``; written with the next flush. A writer without a sidecar ignores it."""
+        meta = self._meta
+        if meta is None or not values:
+            return
+        entry = {"t": round(t, 4), **values}
+        self._meta = {**meta, "changes": [*meta.get("changes", ()), entry]}
+        self._wake.set()
+
+    def set_meta(self, key: str, value: Any) -> None:
+        """Set one sidecar key (written with the next flush); no sidecar: ignored."""
+        meta = self._meta
+        if meta is not None:
+            self._meta = {**meta, key: value}
             self._wake.set()
 
     async def run(self) -> None:
@@ -324,7 +358,7 @@ class TelemetryWriter:
         lines = list(self._pending)
         self._pending.clear()
         self._next_flush_at = self._clock() + self._flush_interval
-        if not lines and self._started:
+        if not lines and self._started and self._meta is self._meta_written:
             return
         errors = self._write_errors
         # Shielded: cancelling this await (run() being cancelled) must not cancel a batch still
@@ -381,7 +415,7 @@ class TelemetryWriter:
             if self._closed_file:
                 self._rows_dropped += len(lines)
                 return
-            if not lines and self._started:
+            if not lines and self._started and self._meta is self._meta_written:
                 return
             done = 0  # lines of this batch that are on disk (fsync'ed)
             unsynced = 0
@@ -400,6 +434,8 @@ class TelemetryWriter:
                     unsynced += 1
                 self._sync(handle)
                 done += unsynced
+                if self._meta is not self._meta_written:
+                    self._write_meta()
             except OSError as err:
                 self._write_errors += 1
                 self._last_error = f"{type(err).__name__}: {err}"
@@ -443,11 +479,18 @@ class TelemetryWriter:
         self._durable_size = self._size
 
     def _write_meta(self) -> None:
-        text = json.dumps({**(self._meta or {}), "note": ESTIMATES_NOTE}, indent=2, sort_keys=True)
-        with open(meta_path(self._file), "w", encoding="utf-8") as handle:
+        # Written beside the file and renamed over the old sidecar: a reader (or a crash)
+        # sees the previous sidecar or the new one, never half of one.
+        meta = self._meta
+        text = json.dumps({**(meta or {}), "note": ESTIMATES_NOTE}, indent=2, sort_keys=True)
+        target = meta_path(self._file)
+        temporary = target.with_name(target.name + ".tmp")
+        with open(temporary, "w", encoding="utf-8") as handle:
             handle.write(text + "\n")
             handle.flush()
             os.fsync(handle.fileno())
+        os.replace(temporary, target)
+        self._meta_written = meta
 
     def _sync_directory(self) -> None:
         # Makes a new or renamed file's directory entry durable (power loss after rotation).
@@ -492,17 +535,52 @@ class TelemetryWriter:
 class TelemetryTap:
     """The daemon's ``on_tick`` callback: each tick's snapshot as a :class:`TelemetryWriter` row.
 
-    ``t0`` defaults to the first tick's time.
+    ``t0`` defaults to the first tick's time. Besides the row (with its law columns), it keeps
+    the sidecar's record of the run: ``settings`` and ``path`` as the first tick found them,
+    then one ``changes`` entry per run-time change (law, gains, geometry, limits, y_T source,
+    slip compensation, path), stamped with the ``t`` of the first row computed with it. A
+    change is found by identity (the connection swaps frozen values), so a tick without one
+    costs two comparisons.
     """
 
     def __init__(self, writer: TelemetryWriter, *, t0: float | None = None, segment: str = ""):
         self._writer = writer
         self._t0 = t0
         self._segment = segment
+        self._law = LawColumns()
+        self._settings: ControlSettings | None = None
+        self._path: TrackPath | None = None
+        self._started = False
 
     def __call__(self, snap: Snapshot) -> None:
         now = snap.at
         if self._t0 is None:
             self._t0 = now
+        settings = snap.settings
+        if settings is not self._settings or snap.path is not self._path:
+            self._record_change(snap, now - self._t0)
         row, mode, fault = row_from_snapshot(snap, self._t0, segment=self._segment)
-        self._writer.write(row, mode, fault, now, sliding_columns(snap))
+        law = (
+            _NO_LAW_COLUMNS
+            if settings is None
+            else self._law(settings, snap.law_tick, snap.command_kind.value)
+        )
+        self._writer.write(row, mode, fault, now, sliding_columns(snap), law)
+
+    def _record_change(self, snap: Snapshot, t: float) -> None:
+        writer = self._writer
+        settings, path = snap.settings, snap.path
+        new: dict[str, Any] = {}
+        if settings is not None:
+            new.update(settings_fields(settings))
+        new.update(path_fields(path))
+        if not self._started:
+            self._started = True
+            writer.set_meta("settings", {"t": round(t, 4), **new})
+        else:
+            old: dict[str, Any] = {}
+            if self._settings is not None:
+                old.update(settings_fields(self._settings))
+            old.update(path_fields(self._path))
+            writer.record_change(t, {k: v for k, v in new.items() if old.get(k) != v})
+        self._settings, self._path = settings, path

@@ -1,0 +1,246 @@
+"""Audit one logged law evaluation: call the law again on its logged inputs, compare.
+
+Theory of operation
+-------------------
+A telemetry row's law columns (:mod:`implementd.formats.audit`, docs/telemetry.md) hold what
+one law evaluation saw -- the settings in force, the deviation (y, theta~, c, c', an exact y_T),
+the measurement (v, delta_meas), the sliding angles it compensated and, for the predictive law,
+the curvature preview with the previous request -- and what it returned. The laws are pure
+functions of exactly these (:func:`implementd.core.controller.evaluate_law`, the function the
+controller itself calls), and the floats are logged so that they read back to the same
+doubles, so the recomputed command must equal the logged one bit for bit: any difference means
+the file was changed, or the running code is not the code that wrote it.
+
+What is compared, per row (:func:`audit_record`):
+
+- the command: ``law_angle`` and ``law_unsaturated`` (rad); their largest absolute difference
+  is the row's discrepancy;
+- the refusal reason, the saturation flag, the y_T the law used (and whether it came from
+  eq. RelationEcart, ``formula``, or from T's projection, ``exact``) and y_d: a mismatch of
+  any of these, or a command logged where the law refuses (or the reverse), is an infinite
+  discrepancy (it names the field).
+
+Laws: classical, desired-deviation, line-shift, backstepping (plain or in their sliding form,
+:mod:`implementd.core.sliding_laws`) and predictive (from the logged preview) are recomputed.
+``mpc`` is not: its OSQP solve is warm-started from the previous tick's solution and stops
+after a bounded number of iterations, so its command depends on solver state that is not a
+law input (:mod:`implementd.core.mpc`); for mpc rows only the saturation is checked
+(law_angle = clip(law_unsaturated, +-max_angle)).
+
+Sans-IO: pure functions of the record.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+
+from implementd.core.controller import ControlSettings, evaluate_law
+from implementd.core.laws import CannotCommand, Deviation, LawName, Measurement
+from implementd.core.predictive import CurvaturePreview
+from implementd.core.sliding_laws import SlidingAngles
+
+__all__ = [
+    "DELTA_CMD_RESOLUTION",
+    "NOT_RECOMPUTABLE",
+    "AuditTally",
+    "AuditVerdict",
+    "LawRecord",
+    "Worst",
+    "audit_record",
+    "tool_source",
+]
+
+NOT_RECOMPUTABLE: Mapping[LawName, str] = MappingProxyType(
+    {
+        LawName.MPC: (
+            "its OSQP solve is warm-started from the previous tick's solution (solver state, "
+            "not a law input), so only its saturation is checked"
+        ),
+    }
+)
+
+
+@dataclass(frozen=True, slots=True)
+class LawRecord:
+    """One logged law evaluation: its inputs and its outputs as the row gives them."""
+
+    settings: ControlSettings
+    deviation: Deviation
+    measurement: Measurement
+    sliding: SlidingAngles | None
+    preview: CurvaturePreview | None
+    # outputs
+    tool_lateral: float | None
+    tool_source: str  # "formula", "exact" or "" (the law used no y_T)
+    desired_lateral: float | None
+    unsaturated: float | None
+    angle: float | None
+    saturated: bool
+    refusal: CannotCommand | None
+    command_kind: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class AuditVerdict:
+    """The comparison of one row: ``discrepancy`` in rad (inf for a mismatch ``detail`` names)."""
+
+    discrepancy: float
+    detail: str
+    recomputed: bool  # False: the law is not recomputable (NOT_RECOMPUTABLE)
+    angle: float | None = None  # the recomputed command
+
+
+def _same(a: float | None, b: float | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return a == b or (math.isnan(a) and math.isnan(b))
+
+
+def _difference(a: float | None, b: float | None) -> float:
+    if a is None and b is None:
+        return 0.0
+    if a is None or b is None:
+        return math.inf
+    difference = abs(a - b)
+    return math.inf if math.isnan(difference) else difference
+
+
+def _saturation_only(record: LawRecord) -> AuditVerdict:
+    unsat, angle = record.unsaturated, record.angle
+    if unsat is None or angle is None:
+        if (unsat is None) != (angle is None) or (angle is None) == (record.refusal is None):
+            return AuditVerdict(math.inf, "command and refusal disagree", False)
+        return AuditVerdict(0.0, "", False)
+    limit = record.settings.limits.max_angle
+    clipped = min(max(unsat, -limit), limit)
+    if record.saturated != (clipped != unsat):
+        return AuditVerdict(math.inf, "law_saturated disagrees with the command", False)
+    return AuditVerdict(_difference(clipped, angle), "law_angle vs clip(law_unsaturated)", False)
+
+
+def audit_record(record: LawRecord) -> AuditVerdict:
+    """Recompute ``record``'s command with the law itself and compare (module docstring)."""
+    settings = record.settings
+    if settings.law in NOT_RECOMPUTABLE:
+        return _saturation_only(record)
+    command = evaluate_law(
+        settings,
+        settings.geometry,
+        record.deviation,
+        record.measurement,
+        record.preview,
+        record.sliding,
+    )
+    diag = command.diagnostics
+    recomputed_source = tool_source(record.deviation, diag.tool_lateral)
+    checks: tuple[tuple[str, bool, str], ...] = (
+        (
+            "law_refusal",
+            command.cannot_command == record.refusal,
+            f"logged {_text(record.refusal)}, recomputed {_text(command.cannot_command)}",
+        ),
+        (
+            "law_saturated",
+            command.saturated == record.saturated,
+            f"logged {record.saturated}, recomputed {command.saturated}",
+        ),
+        (
+            "law_y_t",
+            _same(diag.tool_lateral, record.tool_lateral),
+            f"logged {record.tool_lateral!r}, recomputed {diag.tool_lateral!r}",
+        ),
+        (
+            "law_y_t_source",
+            recomputed_source == record.tool_source,
+            f"logged {record.tool_source or '(none)'}, recomputed {recomputed_source or '(none)'}",
+        ),
+        (
+            "law_y_d",
+            _same(diag.desired_lateral, record.desired_lateral),
+            f"logged {record.desired_lateral!r}, recomputed {diag.desired_lateral!r}",
+        ),
+    )
+    for name, ok, detail in checks:
+        if not ok:
+            return AuditVerdict(math.inf, f"{name}: {detail}", True, command.angle)
+    angle_diff = _difference(command.angle, record.angle)
+    unsat_diff = _difference(command.unsaturated, record.unsaturated)
+    if unsat_diff > angle_diff:
+        detail = (
+            f"law_unsaturated logged {record.unsaturated!r}, recomputed {command.unsaturated!r}"
+        )
+        return AuditVerdict(unsat_diff, detail, True, command.angle)
+    detail = f"law_angle logged {record.angle!r}, recomputed {command.angle!r}"
+    return AuditVerdict(angle_diff, detail, True, command.angle)
+
+
+def tool_source(deviation: Deviation, used: float | None) -> str:
+    """Where the y_T a law ``used`` came from: "exact" (T projected and given to the law),
+    "formula" (eq. RelationEcart from y, theta~, c), "" (the law used none)."""
+    if used is None:
+        return ""
+    return "formula" if deviation.tool_lateral is None else "exact"
+
+
+def _text(reason: CannotCommand | None) -> str:
+    return "(none)" if reason is None else reason.value
+
+
+# Half a unit of the delta_cmd column's last digit (6 decimals), plus rounding slack: how far
+# the command sent may differ from the law's in the file without having been changed.
+DELTA_CMD_RESOLUTION = 0.5e-6 + 1e-12
+
+
+@dataclass(frozen=True, slots=True)
+class Worst:
+    """The largest discrepancy so far: where and what."""
+
+    discrepancy: float
+    line: int
+    t: float
+    detail: str
+
+
+class AuditTally:
+    """Counts and the largest discrepancy over the rows of one file (fed row by row)."""
+
+    def __init__(self, tolerance: float) -> None:
+        self.tolerance = tolerance
+        self.rows = 0
+        self.without_law = 0
+        self.recomputed: dict[str, int] = {}
+        self.not_recomputed: dict[str, int] = {}
+        self.sent_checked = 0
+        self.over_tolerance = 0
+        self.worst = Worst(0.0, 0, math.nan, "")
+
+    def add(
+        self, record: LawRecord | None, sent: float | None, line: int, t: float
+    ) -> AuditVerdict | None:
+        """One row: its law evaluation (None: none) and the command it sent (``delta_cmd``)."""
+        self.rows += 1
+        if record is None:
+            self.without_law += 1
+            return None
+        verdict = audit_record(record)
+        law = record.settings.law.value
+        counts = self.recomputed if verdict.recomputed else self.not_recomputed
+        counts[law] = counts.get(law, 0) + 1
+        discrepancy, detail = verdict.discrepancy, verdict.detail
+        if record.command_kind == "law" and sent is not None and record.angle is not None:
+            # What was sent while the law commanded must be the law's angle.
+            self.sent_checked += 1
+            excess = max(0.0, abs(sent - record.angle) - DELTA_CMD_RESOLUTION)
+            if excess > discrepancy:
+                discrepancy = excess
+                detail = f"delta_cmd {sent!r} is not law_angle {record.angle!r}"
+        if math.isnan(discrepancy):
+            discrepancy = math.inf
+        if not discrepancy <= self.tolerance:
+            self.over_tolerance += 1
+        if discrepancy > self.worst.discrepancy:
+            self.worst = Worst(discrepancy, line, t, detail)
+        return verdict
