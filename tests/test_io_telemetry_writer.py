@@ -32,8 +32,8 @@ from implementd.core.laws import LawName
 from implementd.core.path import MatchStatus, Path, PathTracker
 from implementd.core.supervisor import Fault, Mode
 from implementd.errors import ConfigError
-from implementd.formats.config import DaemonConfig, load_config
 from implementd.formats.audit import LAW_HEADER
+from implementd.formats.config import DaemonConfig, load_config
 from implementd.formats.figures import write_report
 from implementd.formats.telemetry import TELEMETRY_HEADER, TelemetryRow, meta_path, read_telemetry
 from implementd.io.dbc_file import load_protocol

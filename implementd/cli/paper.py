@@ -50,8 +50,8 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from implementd.formats.figures import write_report
-    from implementd.formats.telemetry import write_telemetry
     from implementd.sim.experiments import format_tables, reproduce
+    from implementd.sim.offline import write_result
 
     out = Path(args.out)
     reproduction = reproduce(
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         files = []
         for result in results:
             file = out / group / f"{result.run.law.value}-ts{result.run.implement.ts:+.2f}.csv"
-            write_telemetry(file, result.rows, result.meta)
+            write_result(file, result)
             files.append(file)
         if files:
             write_report(files, out / group / "figures")

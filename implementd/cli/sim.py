@@ -130,8 +130,7 @@ def _run_optimal(args: argparse.Namespace, scenario: Scenario) -> int:
 
 def _run_offline(args: argparse.Namespace) -> int:
     from implementd.core.geometry import ImplementGeometry
-    from implementd.formats.telemetry import write_telemetry
-    from implementd.sim.offline import error_stats, simulate, tool_errors
+    from implementd.sim.offline import error_stats, simulate, tool_errors, write_result
     from implementd.sim.scenario import Run, load_scenario
 
     scenario = load_scenario(args.scenario)
@@ -181,7 +180,7 @@ def _run_offline(args: argparse.Namespace) -> int:
                 out = out.with_name(
                     f"{out.stem}-{run.law.value}-ts{run.implement.ts:+.2f}{out.suffix or '.csv'}"
                 )
-            write_telemetry(out, result.rows, result.meta)
+            write_result(out, result)
             print(f"  telemetry: {out}")
     print("|y_T| in metres (exact projection of the implement point onto the path)")
     return 0

@@ -43,6 +43,7 @@ __all__ = [
     "audit_file",
     "format_preview",
     "parse_law_record",
+    "parse_preview",
     "path_fields",
     "settings_fields",
 ]
@@ -308,7 +309,7 @@ def _parse_settings(record: Mapping[str, str], where: str) -> ControlSettings:
                 else:
                     values[name] = float(value)
             predictive = PredictiveGains(**values)  # type: ignore[arg-type]
-        return ControlSettings(
+        settings = ControlSettings(
             law=law,
             gains=Gains(
                 classical=ClassicalGains(kp=num("kp"), kd=num("kd")),
@@ -326,13 +327,15 @@ def _parse_settings(record: Mapping[str, str], where: str) -> ControlSettings:
             predictive=predictive,
             slip_compensation=record["slip_compensation"] == "1",
         )
+        settings.geometry  # noqa: B018 - validates the wheelbase (ControlGeometry checks it)
+        return settings
     except TelemetryError:
         raise
     except (ImplementdError, ValueError, TypeError) as err:
         raise TelemetryError(f"{where}: settings do not read: {err}") from err
 
 
-def _parse_preview(text: str, where: str) -> CurvaturePreview | None:
+def parse_preview(text: str, where: str) -> CurvaturePreview | None:
     from implementd.core.predictive import CurvaturePreview
 
     if not text:
@@ -435,7 +438,7 @@ def parse_law_record(
         ),
         measurement=Measurement(speed=req("law_v"), steering_angle=req("law_delta_meas")),
         sliding=sliding,
-        preview=_parse_preview(record["law_preview"], where),
+        preview=parse_preview(record["law_preview"], where),
         tool_lateral=num("law_y_t"),
         tool_source=source,
         desired_lateral=num("law_y_d"),

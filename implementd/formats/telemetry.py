@@ -12,7 +12,8 @@ import csv
 import io
 import json
 import math
-from collections.abc import Iterable, Mapping
+import os
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -77,21 +78,41 @@ def _optional(value: float | None, digits: int) -> str:
     return "" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
-def write_rows(handle: IO[str], rows: Iterable[TelemetryRow], *, header: bool = True) -> None:
+def write_rows(
+    handle: IO[str],
+    rows: Iterable[TelemetryRow],
+    *,
+    header: bool = True,
+    extra_header: Sequence[str] = (),
+    extra: Sequence[str] = (),
+) -> None:
+    """The rows as CSV; ``extra`` (one per row, when given) is each row's trailing columns,
+    already comma separated and needing no quoting (formats.audit's law columns)."""
     writer = csv.writer(handle, lineterminator="\n")
     if header:
-        writer.writerow(TELEMETRY_HEADER)
-    for row in rows:
-        writer.writerow(row.as_csv())
+        writer.writerow((*TELEMETRY_HEADER, *extra_header))
+    if not extra:
+        for row in rows:
+            writer.writerow(row.as_csv())
+        return
+    trailing = csv.writer(handle, lineterminator=",")
+    for row, tail in zip(rows, extra, strict=True):
+        trailing.writerow(row.as_csv())
+        handle.write(tail + "\n")
 
 
 def write_telemetry(
-    file: str | Path, rows: Iterable[TelemetryRow], meta: Mapping[str, Any]
+    file: str | os.PathLike[str],
+    rows: Iterable[TelemetryRow],
+    meta: Mapping[str, Any],
+    *,
+    extra_header: Sequence[str] = (),
+    extra: Sequence[str] = (),
 ) -> None:
     target = Path(file)
     target.parent.mkdir(parents=True, exist_ok=True)
     with target.open("w", encoding="utf-8", newline="") as handle:
-        write_rows(handle, rows)
+        write_rows(handle, rows, extra_header=extra_header, extra=extra)
     meta_path(target).write_text(
         json.dumps(dict(meta), indent=2, sort_keys=True) + "\n", encoding="utf-8"
     )

@@ -17,13 +17,14 @@ for T, so ``tool_err`` is the exact y_T whatever the law used.
 from __future__ import annotations
 
 import math
+import os
 from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from implementd.core.angles import wrap_angle
-from implementd.core.controller import Controller, ControlSettings
+from implementd.core.controller import Controller, ControlSettings, TickResult
 from implementd.core.estimation import EstimatorConfig, Pose2D, PoseEstimator
 from implementd.core.geometry import tool_point
 from implementd.core.laws import SteeringLimits, ToolErrorSource
@@ -31,7 +32,8 @@ from implementd.core.path import MatchStatus, PathTracker
 from implementd.core.sliding import SlidingObserver, SlidingObserverConfig
 from implementd.core.sliding_laws import Compensation
 from implementd.core.supervisor import fix_qualities_at_least
-from implementd.formats.telemetry import TelemetryRow
+from implementd.formats.audit import LAW_HEADER, LawColumns, path_fields, settings_fields
+from implementd.formats.telemetry import TelemetryRow, write_telemetry
 from implementd.sim.dynamic import DynamicVehicle, Ground, slope_equilibrium
 from implementd.sim.motion_heading import SimulatedMotionHeading
 from implementd.sim.scenario import Event, EventKind, Run, Scenario
@@ -48,6 +50,7 @@ class RunResult:
     saturated_ticks: int
     meta: dict[str, object] = field(default_factory=dict)
     sliding: tuple[SlidingSample, ...] = ()
+    law_columns: tuple[str, ...] = ()  # per row: formats.audit's law columns (empty: none)
 
     @property
     def label(self) -> str:
@@ -220,6 +223,8 @@ def simulate(
     started: dict[int, float] = {}
     rows: list[TelemetryRow] = []
     extras: list[SlidingSample] = []
+    law_columns: list[str] = []
+    format_law = LawColumns()
     cannot_command = 0
     saturated = 0
     stop_reason = "duration limit"
@@ -297,6 +302,7 @@ def simulate(
         estimate = estimator.predict(t, steering_angle=steering_measured, can_speed=speed_measured)
         command_angle: float | None = None
         compensation = Compensation.OFF
+        result: TickResult | None = None
         if estimate is not None:
             result = controller.tick(
                 estimate.pose, speed_measured, steering_measured, sliding_estimate
@@ -339,6 +345,9 @@ def simulate(
                 v=speed_measured,
             )
         )
+        law_columns.append(
+            format_law(settings, result, "measured" if command_angle is None else "law")
+        )
         true_beta = (
             dynamic.sliding_angles() if dynamic is not None else (vehicle_model.side_slip, 0.0)
         )
@@ -377,6 +386,7 @@ def simulate(
         "segments": [[seg.name, seg.start, seg.end] for seg in scenario.segments],
         "vehicle_model": scenario.dynamics.model,
         "slip_compensation": compensate,
+        "settings": {"t": 0.0, **settings_fields(settings), **path_fields(path)},
     }
     if run.grip is not None:
         meta["grip"] = run.grip
@@ -389,6 +399,40 @@ def simulate(
         saturated_ticks=saturated,
         meta=meta,
         sliding=tuple(extras),
+        law_columns=tuple(law_columns),
+    )
+
+
+SIM_EXTRA_HEADER: tuple[str, ...] = (
+    "true_beta_rear",
+    "true_beta_front",
+    "beta_rear",
+    "beta_front",
+    "compensation",
+    *LAW_HEADER,
+)
+
+
+def write_result(file: str | os.PathLike[str], result: RunResult) -> None:
+    """``result``'s telemetry file and sidecar: the truth, the sliding angles (true and as the
+    observer estimated them) and the law columns (docs/telemetry.md)."""
+
+    def angle(value: float | None) -> str:
+        return "" if value is None or not math.isfinite(value) else f"{value:.6f}"
+
+    extra: tuple[str, ...] = ()
+    if result.law_columns and len(result.sliding) == len(result.rows):
+        extra = tuple(
+            f"{angle(b.beta_rear)},{angle(b.beta_front)},{angle(b.estimate_rear)},"
+            f"{angle(b.estimate_front)},{b.compensation.value},{law}"
+            for b, law in zip(result.sliding, result.law_columns, strict=True)
+        )
+    write_telemetry(
+        file,
+        result.rows,
+        result.meta,
+        extra_header=SIM_EXTRA_HEADER if extra else (),
+        extra=extra,
     )
 
 
