@@ -14,6 +14,7 @@ import json
 import math
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path as FilePath
 
@@ -148,13 +149,14 @@ def test_a_tampered_row_is_found_and_named(
     col = {name: i for i, name in enumerate(header)}
     k = engaged_row(header, rows)
     line = k + 2
-    for name, change in (
+    changes: list[tuple[str, Callable[[str], str]]] = [
         ("law_angle", lambda v: repr(float(v) + 1e-6)),  # the output
         ("law_y", lambda v: repr(float(v) + 0.01)),  # an input
         ("k_theta", lambda v: "0.7"),  # a gain
         ("law_refusal", lambda v: "alpha-singular"),  # the reason
         ("law_y_t", lambda v: repr(float(v) - 0.02)),  # the y_T the law used
-    ):
+    ]
+    for name, change in changes:
         tampered = [list(row) for row in rows]
         tampered[k][col[name]] = change(tampered[k][col[name]])
         file = tmp_path / f"{name}.csv"

@@ -437,7 +437,7 @@ def test_rotation_keeps_backups_each_readable_alone(tmp_path: FilePath) -> None:
     meta = {"label": "daemon backstepping", "law": "backstepping"}
 
     async def body() -> TelemetryWriter:
-        w = writer(file, max_bytes=2000, backups=2, meta=meta)
+        w = writer(file, max_bytes=4096, backups=2, meta=meta)
         for k in range(count):
             w.write(numbered_row(k), "engaged", "", now=float(k))
             if k % 7 == 0:
@@ -470,7 +470,7 @@ def test_rotation_keeps_backups_each_readable_alone(tmp_path: FilePath) -> None:
     max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(
-    max_bytes=st.integers(512, 4000),
+    max_bytes=st.integers(4096, 12000),
     backups=st.integers(0, 3),
     batches=st.lists(st.integers(0, 40), min_size=1, max_size=8),
 )

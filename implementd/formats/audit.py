@@ -24,17 +24,30 @@ from collections.abc import Mapping
 from dataclasses import asdict
 from typing import TYPE_CHECKING
 
-from implementd.core.audit import tool_source
-from implementd.errors import TelemetryError
+from implementd.core.audit import AuditTally, LawRecord, tool_source
+from implementd.core.controller import ControlSettings
+from implementd.core.geometry import ImplementGeometry
+from implementd.core.laws import (
+    BacksteppingGains,
+    CannotCommand,
+    ClassicalGains,
+    Deviation,
+    Gains,
+    LawName,
+    Measurement,
+    SteeringLimits,
+    ToolErrorSource,
+)
+from implementd.core.predictive import CurvaturePreview, PredictiveGains, Profile
+from implementd.core.sliding_laws import SlidingAngles
+from implementd.errors import ImplementdError, TelemetryError
+from implementd.formats.telemetry import Telemetry, read_telemetry
 
 if TYPE_CHECKING:
     from pathlib import Path as Path_
 
-    from implementd.core.audit import AuditTally, LawRecord
-    from implementd.core.controller import ControlSettings, TickResult
+    from implementd.core.controller import TickResult
     from implementd.core.path import Path
-    from implementd.core.predictive import CurvaturePreview, PredictiveGains
-    from implementd.formats.telemetry import Telemetry
 
 __all__ = [
     "LAW_HEADER",
@@ -270,19 +283,6 @@ def _required(text: str, name: str, where: str) -> float:
 
 
 def _parse_settings(record: Mapping[str, str], where: str) -> ControlSettings:
-    from implementd.core.controller import ControlSettings
-    from implementd.core.geometry import ImplementGeometry
-    from implementd.core.laws import (
-        BacksteppingGains,
-        ClassicalGains,
-        Gains,
-        LawName,
-        SteeringLimits,
-        ToolErrorSource,
-    )
-    from implementd.core.predictive import PredictiveGains, Profile
-    from implementd.errors import ImplementdError
-
     def num(name: str) -> float:
         return _required(record[name], name, where)
 
@@ -336,8 +336,6 @@ def _parse_settings(record: Mapping[str, str], where: str) -> ControlSettings:
 
 
 def parse_preview(text: str, where: str) -> CurvaturePreview | None:
-    from implementd.core.predictive import CurvaturePreview
-
     if not text:
         return None
     parts = text.split(";")
@@ -393,10 +391,6 @@ def parse_law_record(
 
     ``where`` ("file:line") prefixes every error; raises :class:`TelemetryError`.
     """
-    from implementd.core.audit import LawRecord
-    from implementd.core.laws import CannotCommand, Deviation, Measurement
-    from implementd.core.sliding_laws import SlidingAngles
-
     missing = [name for name in LAW_HEADER if name not in record]
     if missing:
         raise TelemetryError(f"{where}: no law columns ({', '.join(missing[:3])}, ...)")
@@ -455,9 +449,6 @@ def audit_file(file: str | Path_, tolerance: float) -> tuple[AuditTally, Telemet
 
     Raises :class:`TelemetryError` for a file that does not read or has no law columns.
     """
-    from implementd.core.audit import AuditTally
-    from implementd.formats.telemetry import read_telemetry
-
     telemetry = read_telemetry(file)
     extra = telemetry.extra
     missing = [name for name in LAW_HEADER if name not in extra]

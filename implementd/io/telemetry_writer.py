@@ -95,7 +95,7 @@ ESTIMATES_NOTE = (
     "daemon's estimates (GNSS + dead reckoning), not ground truth"
 )
 
-_MIN_MAX_BYTES = 512
+_MIN_MAX_BYTES = 4096  # the header (~600 bytes) and a long row (a predictive preview) fit
 _NAN = math.nan
 _NO_LAW_COLUMNS = "," * (len(LAW_HEADER) - 1)
 
