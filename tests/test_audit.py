@@ -68,8 +68,10 @@ def write_rows(file: FilePath, header: list[str], rows: list[list[str]]) -> None
     file.write_text(buffer.getvalue(), encoding="utf-8")
 
 
-def engaged_row(header: list[str], rows: list[list[str]]) -> int:
-    """Index of a row whose law commanded (not saturated) while engaged, mid-file."""
+def engaged_row(file: FilePath) -> tuple[list[str], list[list[str]], dict[str, int], int]:
+    """The file's header, rows, column indices and the index of a row whose law commanded
+    (not saturated) while engaged, mid-file."""
+    header, rows = rows_of(file)
     col = {name: i for i, name in enumerate(header)}
     candidates = [
         k
@@ -77,7 +79,7 @@ def engaged_row(header: list[str], rows: list[list[str]]) -> int:
         if row[col["command_kind"]] == "law" and row[col["law_saturated"]] == "0"
     ]
     assert len(candidates) > 100
-    return candidates[len(candidates) // 2]
+    return header, rows, col, candidates[len(candidates) // 2]
 
 
 # ---- the daemon's file ---------------------------------------------------------------------------
@@ -145,9 +147,7 @@ def test_sidecar_records_the_start_and_every_run_time_change(daemon_run: FilePat
 def test_a_tampered_row_is_found_and_named(
     daemon_run: FilePath, tmp_path: FilePath, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    header, rows = rows_of(daemon_run)
-    col = {name: i for i, name in enumerate(header)}
-    k = engaged_row(header, rows)
+    header, rows, col, k = engaged_row(daemon_run)
     line = k + 2
     changes: list[tuple[str, Callable[[str], str]]] = [
         ("law_angle", lambda v: repr(float(v) + 1e-6)),  # the output
@@ -184,9 +184,7 @@ def test_a_tampered_row_is_found_and_named(
 def test_malformed_files_exit_2_with_one_line(
     daemon_run: FilePath, tmp_path: FilePath, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    header, rows = rows_of(daemon_run)
-    col = {name: i for i, name in enumerate(header)}
-    k = engaged_row(header, rows)
+    header, rows, col, k = engaged_row(daemon_run)
     cases: dict[str, tuple[list[str], list[list[str]]]] = {}
     bad = [list(row) for row in rows]
     bad[k][col["law_theta"]] = "zero"
@@ -231,9 +229,7 @@ def test_predictive_daemon_run_audits_to_zero_from_its_logged_preview(
     assert code == 0
     assert "(predictive " in out[0]
     assert out[-1] == "largest discrepancy: 0 rad"
-    header, rows = rows_of(file)
-    col = {name: i for i, name in enumerate(header)}
-    k = engaged_row(header, rows)
+    header, rows, col, k = engaged_row(file)
     preview = rows[k][col["law_preview"]].split(";")
     ahead = len(preview) // 2  # a curvature sample ahead of T, which the law integrates
     preview[ahead] = repr(float(preview[ahead].split("*")[0]) + 0.01)

@@ -17,10 +17,10 @@ from implementd.cli import main
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import LawName
 from implementd.formats.telemetry import TELEMETRY_HEADER, read_telemetry
-from implementd.sim.offline import error_stats, simulate, tool_errors
+from implementd.sim.offline import SIM_EXTRA_HEADER, error_stats, simulate, tool_errors
 from implementd.sim.scenario import Run, load_scenario
 
-HEADER_LINE = ",".join(TELEMETRY_HEADER)
+HEADER_LINE = ",".join((*TELEMETRY_HEADER, *SIM_EXTRA_HEADER))  # sim --out: truth + law columns
 
 
 RTK_LOG = Path(__file__).resolve().parent / "data" / "captures" / "nmea" / "gpsd" / "nmea-rtk.log"

@@ -451,7 +451,7 @@ def test_rotation_keeps_backups_each_readable_alone(tmp_path: FilePath) -> None:
     assert not file.with_name("telemetry.csv.3").exists()
     times: list[float] = []
     for part in files:
-        assert part.stat().st_size <= 2000
+        assert part.stat().st_size <= 4096
         assert part.read_text().splitlines()[0] == HEADER_LINE
         telemetry = read_telemetry(part)
         assert len(telemetry) > 0

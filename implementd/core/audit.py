@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import MappingProxyType
 
 from implementd.core.controller import ControlSettings, evaluate_law
@@ -204,18 +204,18 @@ class Worst:
     detail: str
 
 
+@dataclass(slots=True)
 class AuditTally:
     """Counts and the largest discrepancy over the rows of one file (fed row by row)."""
 
-    def __init__(self, tolerance: float) -> None:
-        self.tolerance = tolerance
-        self.rows = 0
-        self.without_law = 0
-        self.recomputed: dict[str, int] = {}
-        self.not_recomputed: dict[str, int] = {}
-        self.sent_checked = 0
-        self.over_tolerance = 0
-        self.worst = Worst(0.0, 0, math.nan, "")
+    tolerance: float
+    rows: int = 0
+    without_law: int = 0
+    recomputed: dict[str, int] = field(default_factory=dict)  # rows per law
+    not_recomputed: dict[str, int] = field(default_factory=dict)
+    sent_checked: int = 0  # rows whose delta_cmd was compared with law_angle
+    over_tolerance: int = 0
+    worst: Worst = field(default_factory=lambda: Worst(0.0, 0, math.nan, ""))
 
     def add(
         self, record: LawRecord | None, sent: float | None, line: int, t: float
