@@ -181,6 +181,31 @@ def test_a_tampered_row_is_found_and_named(
     assert out[-1].startswith("largest discrepancy: 0.000999")
 
 
+def test_rows_and_sidecar_must_agree_on_the_settings(
+    daemon_run: FilePath, tmp_path: FilePath, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, _ = audit(str(daemon_run), capsys=capsys)
+    assert code == 0
+    assert "sidecar: the settings at the start and 2 run-time changes" in "\n".join(out)
+    meta = json.loads(meta_path(daemon_run).read_text(encoding="utf-8"))
+    file = tmp_path / "telemetry.csv"
+    file.write_bytes(daemon_run.read_bytes())
+    for forged, detail in (
+        ({**meta, "changes": [{"t": 6.0, "k_y": 0.19}, meta["changes"][1]]}, "k_y"),
+        ({**meta, "changes": meta["changes"][1:]}, "k_y"),  # a change left out
+        ({**meta, "settings": {**meta["settings"], "law": "classical"}}, "law"),
+    ):
+        meta_path(file).write_text(json.dumps(forged), encoding="utf-8")
+        code, out, _ = audit(str(file), capsys=capsys)
+        assert code == 1
+        assert f"the row's {detail} " in out[-1]
+        assert "is not the sidecar's" in out[-1]
+    meta_path(file).write_text(json.dumps({**meta, "changes": [{"k_y": 0.2}]}), encoding="utf-8")
+    code, _, err = audit(str(file), capsys=capsys)
+    assert code == 2
+    assert "every change needs a numeric t" in err
+
+
 def test_malformed_files_exit_2_with_one_line(
     daemon_run: FilePath, tmp_path: FilePath, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -59,6 +59,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"{law}: {count} rows not recomputed: {NOT_RECOMPUTABLE[LawName(law)]}")
     if tally.sent_checked:
         print(f"delta_cmd compared with law_angle on {tally.sent_checked} rows")
+    changes = telemetry.meta.get("changes", [])
+    if "settings" in telemetry.meta:
+        print(
+            f"sidecar: the settings at the start and {len(changes)} run-time changes, "
+            "compared with every row's"
+        )
     if telemetry.partial_line:
         print("an unterminated last line was not audited (a write cut short)")
     worst = tally.worst

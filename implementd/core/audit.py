@@ -33,8 +33,8 @@ Sans-IO: pure functions of the record.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 
 from implementd.core.controller import ControlSettings, evaluate_law
@@ -48,8 +48,11 @@ __all__ = [
     "AuditTally",
     "AuditVerdict",
     "LawRecord",
+    "SidecarTimeline",
     "Worst",
     "audit_record",
+    "row_settings",
+    "sidecar_mismatch",
     "tool_source",
 ]
 
@@ -185,6 +188,76 @@ def tool_source(deviation: Deviation, used: float | None) -> str:
     return "formula" if deviation.tool_lateral is None else "exact"
 
 
+# The sidecar's settings keys (formats.audit.settings_fields) that a row's columns also hold.
+ROW_SETTINGS: tuple[str, ...] = (
+    "law",
+    "tool_error",
+    "slip_compensation",
+    "wheelbase",
+    "ts",
+    "ty",
+    "k_y",
+    "k_theta",
+    "kp",
+    "kd",
+    "max_angle",
+    "min_speed",
+    "min_alpha",
+    "min_turn_factor",
+)
+
+
+def row_settings(settings: ControlSettings) -> dict[str, object]:
+    """The settings a row's columns hold, keyed as the sidecar records them."""
+    gains, limits, implement = settings.gains, settings.limits, settings.implement
+    return {
+        "law": settings.law.value,
+        "tool_error": settings.tool_error.value,
+        "slip_compensation": settings.slip_compensation,
+        "wheelbase": settings.wheelbase,
+        "ts": implement.ts,
+        "ty": implement.ty,
+        "k_y": gains.backstepping.k_y,
+        "k_theta": gains.backstepping.k_theta,
+        "kp": gains.classical.kp,
+        "kd": gains.classical.kd,
+        "max_angle": limits.max_angle,
+        "min_speed": limits.min_speed,
+        "min_alpha": limits.min_alpha,
+        "min_turn_factor": limits.min_turn_factor,
+    }
+
+
+def sidecar_mismatch(settings: ControlSettings, recorded: Mapping[str, object]) -> str:
+    """ "" when the row's settings are those the sidecar records, else the first difference."""
+    row = row_settings(settings)
+    for key in ROW_SETTINGS:
+        if key in recorded and recorded[key] != row[key]:
+            return f"the row's {key} {row[key]!r} is not the sidecar's {recorded[key]!r}"
+    return ""
+
+
+class SidecarTimeline:
+    """The settings in force at each t, from a sidecar's ``settings`` and ``changes``."""
+
+    def __init__(self, start: Mapping[str, object], changes: Sequence[Mapping[str, object]]):
+        self._current = dict(start)
+        self._pending = list(changes)
+        self._next = 0
+
+    def at(self, t: float) -> Mapping[str, object]:
+        """The settings at ``t`` (times non-decreasing across calls, as rows are)."""
+        pending = self._pending
+        while self._next < len(pending):
+            change = pending[self._next]
+            at = change.get("t")
+            if not isinstance(at, int | float) or at > t + 1e-9:
+                break
+            self._current.update(change)
+            self._next += 1
+        return self._current
+
+
 def _text(reason: CannotCommand | None) -> str:
     return "(none)" if reason is None else reason.value
 
@@ -218,14 +291,24 @@ class AuditTally:
     worst: Worst = field(default_factory=lambda: Worst(0.0, 0, math.nan, ""))
 
     def add(
-        self, record: LawRecord | None, sent: float | None, line: int, t: float
+        self,
+        record: LawRecord | None,
+        sent: float | None,
+        line: int,
+        t: float,
+        recorded: Mapping[str, object] | None = None,
     ) -> AuditVerdict | None:
-        """One row: its law evaluation (None: none) and the command it sent (``delta_cmd``)."""
+        """One row: its law evaluation (None: none), the command it sent (``delta_cmd``) and
+        the settings the sidecar says were in force at ``t`` (None: no record)."""
         self.rows += 1
         if record is None:
             self.without_law += 1
             return None
         verdict = audit_record(record)
+        if recorded is not None and verdict.discrepancy == 0.0:
+            mismatch = sidecar_mismatch(record.settings, recorded)
+            if mismatch:
+                verdict = replace(verdict, discrepancy=math.inf, detail=mismatch)
         law = record.settings.law.value
         counts = self.recomputed if verdict.recomputed else self.not_recomputed
         counts[law] = counts.get(law, 0) + 1

@@ -24,7 +24,13 @@ from collections.abc import Mapping
 from dataclasses import asdict
 from typing import TYPE_CHECKING
 
-from implementd.core.audit import AuditTally, LawRecord, tool_source
+from implementd.core.audit import (
+    AuditTally,
+    LawRecord,
+    SidecarTimeline,
+    row_settings,
+    tool_source,
+)
 from implementd.core.controller import ControlSettings
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import (
@@ -176,30 +182,13 @@ def format_preview(preview: CurvaturePreview) -> str:
 
 def settings_fields(settings: ControlSettings) -> dict[str, object]:
     """The settings as the sidecar records them (flat, JSON-able; ``changes`` diff these)."""
-    gains = settings.gains
-    limits = settings.limits
-    implement = settings.implement
-    return {
-        "law": settings.law.value,
-        "tool_error": settings.tool_error.value,
-        "slip_compensation": settings.slip_compensation,
-        "wheelbase": settings.wheelbase,
-        "implement": implement.name,
-        "ts": implement.ts,
-        "ty": implement.ty,
-        "k_y": gains.backstepping.k_y,
-        "k_theta": gains.backstepping.k_theta,
-        "kp": gains.classical.kp,
-        "kd": gains.classical.kd,
-        "max_angle": limits.max_angle,
-        "min_speed": limits.min_speed,
-        "min_alpha": limits.min_alpha,
-        "min_turn_factor": limits.min_turn_factor,
-        "predictive": {
-            k: str(v) if isinstance(v, str) else v for k, v in asdict(settings.predictive).items()
-        },
-        "mpc": asdict(settings.mpc),
+    fields = row_settings(settings)
+    fields["implement"] = settings.implement.name
+    fields["predictive"] = {
+        k: str(v) if isinstance(v, str) else v for k, v in asdict(settings.predictive).items()
     }
+    fields["mpc"] = asdict(settings.mpc)
+    return fields
 
 
 def path_fields(path: Path | None) -> dict[str, object]:
@@ -462,9 +451,25 @@ def audit_file(file: str | Path_, tolerance: float) -> tuple[AuditTally, Telemet
     columns = [(name, extra[name]) for name in LAW_HEADER]
     times = telemetry.columns["t"]
     sent = telemetry.columns["delta_cmd"]
+    timeline = _timeline(telemetry.meta, file)
     for index in range(len(telemetry)):
         line = index + 2
         record = reader({name: values[index] for name, values in columns}, f"{file}:{line}")
         command = float(sent[index])
-        tally.add(record, command if math.isfinite(command) else None, line, float(times[index]))
+        t = float(times[index])
+        recorded = None if timeline is None else timeline.at(t)
+        tally.add(record, command if math.isfinite(command) else None, line, t, recorded)
     return tally, telemetry
+
+
+def _timeline(meta: Mapping[str, object], file: object) -> SidecarTimeline | None:
+    """The sidecar's record of the settings over time; None for a sidecar without one."""
+    start = meta.get("settings")
+    if start is None:
+        return None
+    changes = meta.get("changes", [])
+    if not isinstance(start, dict) or not isinstance(changes, list):
+        raise TelemetryError(f"{file}: sidecar: settings/changes are not an object/a list")
+    if not all(isinstance(c, dict) and isinstance(c.get("t"), int | float) for c in changes):
+        raise TelemetryError(f"{file}: sidecar: every change needs a numeric t")
+    return SidecarTimeline(start, changes)
