@@ -32,7 +32,7 @@ from implementd.core.laws import LawName
 from implementd.core.path import MatchStatus, Path, PathTracker
 from implementd.core.supervisor import Fault, Mode
 from implementd.errors import ConfigError
-from implementd.formats.audit import LAW_HEADER
+from implementd.formats.audit import LAW_HEADER, audit_file
 from implementd.formats.config import DaemonConfig, load_config
 from implementd.formats.figures import write_report
 from implementd.formats.telemetry import TELEMETRY_HEADER, TelemetryRow, meta_path, read_telemetry
@@ -845,6 +845,11 @@ def test_live_daemon_writes_its_telemetry_file(tmp_path: FilePath) -> None:
     believed = np.nanmedian(np.abs(telemetry.columns["tool_err"][engaged]))
     assert abs(believed - truth_median) < 0.05
     assert len(write_report([file], tmp_path / "figures")) == 2
+    # Every command the live daemon computed is recomputed from its logged inputs, exactly.
+    tally, _ = audit_file(file, 1e-9)
+    assert sum(tally.recomputed.values()) > 2.0 * rate
+    assert tally.sent_checked > 2.0 * rate
+    assert tally.worst.discrepancy == 0.0, tally.worst
 
 
 def point_rows(file: FilePath) -> list[str]:
