@@ -26,7 +26,7 @@ from test_io_telemetry_writer import closed_loop
 from implementd.cli import main
 from implementd.core.audit import AuditTally, LawRecord, audit_record
 from implementd.core.connection import Connection
-from implementd.core.controller import ControlSettings, TickResult
+from implementd.core.controller import ControlSettings, TickResult, evaluate_law
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import (
     BacksteppingGains,
@@ -36,10 +36,16 @@ from implementd.core.laws import (
     LawName,
     Measurement,
     SteeringLimits,
-    compute_command,
 )
-from implementd.core.sliding_laws import SlidingAngles, compute_command_sliding
-from implementd.formats.audit import LAW_HEADER, LawColumns, LawRecordReader, format_preview
+from implementd.core.predictive import CurvaturePreview
+from implementd.core.sliding_laws import SlidingAngles
+from implementd.formats.audit import (
+    LAW_HEADER,
+    LawColumns,
+    LawRecordReader,
+    format_preview,
+    parse_preview,
+)
 from implementd.formats.telemetry import meta_path, read_telemetry
 
 pytestmark = pytest.mark.timeout(120)
@@ -331,24 +337,21 @@ def control_settings(law: LawName = LawName.BACKSTEPPING) -> ControlSettings:
 
 
 def round_trip(
-    cs: ControlSettings, dev: Deviation, meas: Measurement, sliding: SlidingAngles | None
+    cs: ControlSettings,
+    dev: Deviation,
+    meas: Measurement,
+    sliding: SlidingAngles | None,
+    preview: CurvaturePreview | None = None,
 ) -> LawRecord:
-    """A law evaluation formatted into the law columns and read back."""
-    if sliding is None:
-        command = compute_command(cs.law, dev, cs.geometry, cs.gains, cs.limits, meas)
-    else:
-        command = compute_command_sliding(
-            cs.law, dev, cs.geometry, cs.gains, cs.limits, meas, sliding
-        )
-    result = TickResult(None, None, dev, command, sliding, measurement=meas)
+    """A law evaluation (as the controller makes it) formatted into the law columns and read
+    back."""
+    command = evaluate_law(cs, cs.geometry, dev, meas, preview, sliding)
+    result = TickResult(None, None, dev, command, sliding, measurement=meas, preview=preview)
     text = LawColumns()(cs, result, "law")
     fields = next(csv.reader(io.StringIO(text)))
     record = LawRecordReader()(dict(zip(LAW_HEADER, fields, strict=True)), "x:2")
     assert record is not None
     return record
-
-
-finite = st.floats(-1e3, 1e3, allow_nan=False)
 
 
 @settings(max_examples=200, deadline=None)
@@ -380,6 +383,35 @@ def test_any_law_evaluation_round_trips_and_audits_to_zero(
     record = round_trip(
         control_settings(law), Deviation(y, theta, c, dc, exact), Measurement(v, delta), sliding
     )
+    verdict = audit_record(record)
+    assert verdict.recomputed
+    assert verdict.discrepancy == 0.0, verdict.detail
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    y=st.floats(-1.0, 1.0),
+    theta=st.floats(-0.5, 0.5),
+    curvatures=st.lists(st.floats(-0.2, 0.2), min_size=2, max_size=120),
+    start=st.floats(-8.0, 0.0),
+    last=st.one_of(st.none(), st.floats(-0.5, 0.5)),
+    beta=st.one_of(st.none(), st.tuples(st.floats(-0.2, 0.2), st.floats(-0.2, 0.2))),
+)
+def test_predictive_evaluations_round_trip_with_their_preview(
+    y: float,
+    theta: float,
+    curvatures: list[float],
+    start: float,
+    last: float | None,
+    beta: tuple[float, float] | None,
+) -> None:
+    preview = CurvaturePreview(start, 0.25, tuple(curvatures), last)
+    sliding = None if beta is None else SlidingAngles(*beta)
+    cs = control_settings(LawName.PREDICTIVE)
+    record = round_trip(
+        cs, Deviation(y, theta, curvatures[0]), Measurement(1.5, 0.05), sliding, preview
+    )
+    assert record.preview == preview
     verdict = audit_record(record)
     assert verdict.recomputed
     assert verdict.discrepancy == 0.0, verdict.detail
@@ -421,9 +453,6 @@ def test_mpc_rows_are_not_recomputed_but_their_saturation_is_checked() -> None:
 
 
 def test_preview_is_run_length_encoded_and_reads_back() -> None:
-    from implementd.core.predictive import CurvaturePreview
-    from implementd.formats.audit import parse_preview
-
     preview = CurvaturePreview(-5.25, 0.25, (0.0, 0.0, 0.0, 0.1, 0.1, 1 / 3, 0.0), 0.01)
     text = format_preview(preview)
     assert text == "-5.25;0.25;0.01;0.0*3;0.1*2;0.3333333333333333;0.0"
