@@ -21,7 +21,7 @@ from pathlib import Path as FilePath
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_io_telemetry_writer import closed_loop
+from test_io_telemetry_writer import closed_loop, numbered_row, run, writer
 
 from implementd.cli import main
 from implementd.core.audit import AuditTally, LawRecord, audit_record
@@ -457,3 +457,31 @@ def test_preview_is_run_length_encoded_and_reads_back() -> None:
     text = format_preview(preview)
     assert text == "-5.25;0.25;0.01;0.0*3;0.1*2;0.3333333333333333;0.0"
     assert parse_preview(text, "x:2") == preview
+
+
+def test_a_change_rewrites_the_sidecar_with_the_next_flush_and_survives_rotation(
+    tmp_path: FilePath,
+) -> None:
+    file = tmp_path / "t.csv"
+
+    async def body() -> None:
+        w = writer(file, max_bytes=4096, backups=1, meta={"label": "x"})
+        w.write(numbered_row(0), "ready", "", now=0.0)
+        await w.flush()
+        assert "changes" not in json.loads(meta_path(file).read_text(encoding="utf-8"))
+        w.record_change(1.23456, {"k_y": 0.18})
+        w.record_change(2.0, {})  # nothing changed: no entry
+        await w.flush()  # no rows queued: the sidecar alone is rewritten
+        meta = json.loads(meta_path(file).read_text(encoding="utf-8"))
+        assert meta["changes"] == [{"t": 1.2346, "k_y": 0.18}]
+        assert meta["label"] == "x"
+        for k in range(1, 80):  # past max_bytes: the file rotates
+            w.write(numbered_row(k), "ready", "", now=0.0)
+        await w.close()
+        assert w.stats["rotations"] >= 1
+
+    run(body)
+    for part in (file, file.with_name("t.csv.1")):
+        meta = json.loads(meta_path(part).read_text(encoding="utf-8"))
+        assert meta["changes"] == [{"t": 1.2346, "k_y": 0.18}], part
+    assert not list(tmp_path.glob("*.tmp"))
