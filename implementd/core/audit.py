@@ -36,6 +36,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
+from typing import NamedTuple
 
 from implementd.core.controller import ControlSettings, evaluate_law
 from implementd.core.laws import CannotCommand, Deviation, LawName, Measurement
@@ -188,6 +189,15 @@ def tool_source(deviation: Deviation, used: float | None) -> str:
     return "formula" if deviation.tool_lateral is None else "exact"
 
 
+class Worst(NamedTuple):
+    """The largest discrepancy so far: where (file line, row t) and what."""
+
+    discrepancy: float
+    line: int
+    t: float
+    detail: str
+
+
 # The sidecar's settings keys (formats.audit.settings_fields) that a row's columns also hold.
 ROW_SETTINGS: tuple[str, ...] = (
     "law",
@@ -265,16 +275,6 @@ def _text(reason: CannotCommand | None) -> str:
 # Half a unit of the delta_cmd column's last digit (6 decimals), plus rounding slack: how far
 # the command sent may differ from the law's in the file without having been changed.
 DELTA_CMD_RESOLUTION = 0.5e-6 + 1e-12
-
-
-@dataclass(frozen=True, slots=True)
-class Worst:
-    """The largest discrepancy so far: where and what."""
-
-    discrepancy: float
-    line: int
-    t: float
-    detail: str
 
 
 @dataclass(slots=True)

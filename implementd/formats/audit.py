@@ -25,6 +25,7 @@ from dataclasses import asdict
 from typing import TYPE_CHECKING
 
 from implementd.core.audit import (
+    ROW_SETTINGS,
     AuditTally,
     LawRecord,
     SidecarTimeline,
@@ -67,23 +68,9 @@ __all__ = [
     "settings_fields",
 ]
 
-SETTINGS_HEADER: tuple[str, ...] = (
-    "law",
-    "tool_error",
-    "slip_compensation",
-    "wheelbase",
-    "ts",
-    "ty",
-    "k_y",
-    "k_theta",
-    "kp",
-    "kd",
-    "max_angle",
-    "min_speed",
-    "min_alpha",
-    "min_turn_factor",
-    "predictive",
-)
+# The settings columns: those the sidecar also records (core.audit.ROW_SETTINGS), then the
+# predictive law's settings.
+SETTINGS_HEADER: tuple[str, ...] = (*ROW_SETTINGS, "predictive")
 INPUT_HEADER: tuple[str, ...] = (
     "law_y",
     "law_theta",
