@@ -14,6 +14,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Awaitable, Callable
+from dataclasses import replace
 from pathlib import Path as FilePath
 from typing import Any
 
@@ -27,9 +28,11 @@ from implementd.core.connection import Connection, Snapshot
 from implementd.core.estimation import Pose2D
 from implementd.core.geodesy import Datum
 from implementd.core.geometry import tool_point
+from implementd.core.laws import LawName
 from implementd.core.path import MatchStatus, Path, PathTracker
 from implementd.core.supervisor import Fault, Mode
 from implementd.errors import ConfigError
+from implementd.formats.audit import LAW_HEADER, audit_file
 from implementd.formats.config import DaemonConfig, load_config
 from implementd.formats.figures import write_report
 from implementd.formats.telemetry import TELEMETRY_HEADER, TelemetryRow, meta_path, read_telemetry
@@ -434,7 +437,7 @@ def test_rotation_keeps_backups_each_readable_alone(tmp_path: FilePath) -> None:
     meta = {"label": "daemon backstepping", "law": "backstepping"}
 
     async def body() -> TelemetryWriter:
-        w = writer(file, max_bytes=2000, backups=2, meta=meta)
+        w = writer(file, max_bytes=4096, backups=2, meta=meta)
         for k in range(count):
             w.write(numbered_row(k), "engaged", "", now=float(k))
             if k % 7 == 0:
@@ -448,7 +451,7 @@ def test_rotation_keeps_backups_each_readable_alone(tmp_path: FilePath) -> None:
     assert not file.with_name("telemetry.csv.3").exists()
     times: list[float] = []
     for part in files:
-        assert part.stat().st_size <= 2000
+        assert part.stat().st_size <= 4096
         assert part.read_text().splitlines()[0] == HEADER_LINE
         telemetry = read_telemetry(part)
         assert len(telemetry) > 0
@@ -467,7 +470,7 @@ def test_rotation_keeps_backups_each_readable_alone(tmp_path: FilePath) -> None:
     max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(
-    max_bytes=st.integers(512, 4000),
+    max_bytes=st.integers(4096, 12000),
     backups=st.integers(0, 3),
     batches=st.lists(st.integers(0, 40), min_size=1, max_size=8),
 )
@@ -605,12 +608,22 @@ def test_a_line_cut_by_a_crash_is_dropped_on_reading(tmp_path: FilePath) -> None
 # ---- the daemon's core in closed loop, and the report -------------------------------------------
 
 
-def closed_loop(tmp_path: FilePath) -> tuple[FilePath, list[TelemetryRow]]:
+def closed_loop(
+    tmp_path: FilePath,
+    *,
+    during: Callable[[Connection, float], None] | None = None,
+    law: str | None = None,
+) -> tuple[FilePath, list[TelemetryRow]]:
     """A Connection steering the simulated vehicle through real NMEA bytes and CAN frames (no
     clock, no sockets), its ticks taped into a TelemetryWriter; returns the daemon's file and
-    the ground-truth rows of the same ticks (as the simulator computes them)."""
+    the ground-truth rows of the same ticks (as the simulator computes them).
+
+    ``during(core, t)`` is called between ticks (operator changes); ``law`` replaces the
+    scenario's first run's law."""
     scenario = load_scenario(SCENARIO)
     run_spec = scenario.runs[0]
+    if law is not None:
+        run_spec = replace(run_spec, law=LawName(law))
     path_file = tmp_path / "path.csv"
     write_path_csv(scenario.path, path_file, DATUM)
     config_file = tmp_path / "implementd.toml"
@@ -651,6 +664,8 @@ def closed_loop(tmp_path: FilePath) -> tuple[FilePath, list[TelemetryRow]]:
         nonlocal counter
         for tick in range(int(40.0 / period)):
             t = tick * period
+            if during is not None:
+                during(core, t)
             if tick % gnss_every == 0:
                 sample = vehicle.measure_gnss()
                 data = epoch_sentences(
@@ -760,6 +775,7 @@ def test_daemon_file_header_extends_the_simulators(tmp_path: FilePath) -> None:
         "beta_rear",
         "beta_front",
         "compensation",
+        *LAW_HEADER,
     )
     file = tmp_path / "t.csv"
 
@@ -829,6 +845,11 @@ def test_live_daemon_writes_its_telemetry_file(tmp_path: FilePath) -> None:
     believed = np.nanmedian(np.abs(telemetry.columns["tool_err"][engaged]))
     assert abs(believed - truth_median) < 0.05
     assert len(write_report([file], tmp_path / "figures")) == 2
+    # Every command the live daemon computed is recomputed from its logged inputs, exactly.
+    tally, _ = audit_file(file, 1e-9)
+    assert sum(tally.recomputed.values()) > 2.0 * rate
+    assert tally.sent_checked > 2.0 * rate
+    assert tally.worst.discrepancy == 0.0, tally.worst
 
 
 def point_rows(file: FilePath) -> list[str]:
