@@ -1,8 +1,12 @@
 """``implementd check-config FILE``: validate a daemon configuration without starting anything.
 
 Loads what the daemon would load at start -- the configuration, the DBC, the path file, the
-implement presets -- and checks each implement geometry against the path's curvature (H5:
-sqrt(Ts^2 + Ty^2) < 1/|c| for the path's largest |c|; conventions.md). Nothing is opened: no
+implement presets -- and checks each implement geometry against the path's tightest turn (H5:
+sqrt(Ts^2 + Ty^2) < 1/|c| for the path's largest |c|, for the laws that need it; the policy is
+:func:`implementd.core.selection.h5_policy`, docs/h5.md) and the closed loop of each law with
+the configured gains and each geometry (:func:`implementd.core.selection.check_law`: the
+configured law's refusal already stops the load, exit 2; another law's or a preset's is a
+warning, since the daemon refuses to select it but runs). Nothing is opened: no
 serial port, no CAN bus, no socket; the environment (serial device, CAN interface, control
 socket, telemetry and state directories) is only looked at, and a surprise there is a warning,
 since the robot's devices need not exist where the check runs.
@@ -10,8 +14,8 @@ since the robot's devices need not exist where the check runs.
 Each check prints one line, ``OK``, ``WARN``, ``FAIL`` or ``SKIP`` (not applicable), then a
 summary. What fails is what would stop the daemon or keep it from ever engaging: a DBC it
 cannot use, a path file that does not load or has no datum, a broken preset file, the active
-implement violating H5 on the path. A preset that violates H5 is a warning (the daemon refuses
-to select it on this path, but runs).
+implement violating H5 on the path when the configured law needs it. A preset that violates H5
+is a warning (the daemon refuses to select it on this path, but runs).
 
 Exit status: 0 when nothing failed (warnings allowed), 1 when a check failed, 2 when the
 configuration itself does not load (one line naming the key).
@@ -29,8 +33,10 @@ from enum import StrEnum
 from pathlib import Path as FilePath
 from typing import TYPE_CHECKING, TextIO
 
-from implementd.core.geometry import ImplementGeometry, check_h5
-from implementd.errors import ImplementdError
+from implementd.core.geometry import ImplementGeometry
+from implementd.core.laws import Gains, LawName
+from implementd.core.selection import Tightest, check_law, h5_policy, tightest
+from implementd.errors import ConfigError, ImplementdError
 from implementd.formats.presets import load_presets
 
 if TYPE_CHECKING:
@@ -110,23 +116,72 @@ def check_config(config: DaemonConfig) -> list[Check]:
 
     path = _check_path(config, checks)
     presets = _check_presets(config, checks)
-    curvature = path.max_abs_curvature if path is not None else None
-    if curvature is None:
+    turn = tightest(path) if path is not None else None
+    law = config.control.law
+    if turn is None:
         checks.append(Check("h5 active implement", Status.SKIP, "no path to check it against"))
     else:
-        h5 = check_h5(config.implement, curvature)
-        checks.append(Check("h5 active implement", Status.OK if h5.ok else Status.FAIL, h5.message))
+        h5 = h5_policy(law, config.implement, turn)
+        status = Status.OK if h5.holds else Status.WARN if h5.ok else Status.FAIL
+        note = "" if h5.holds or not h5.ok else f" (law {law.value} does not need it)"
+        checks.append(Check("h5 active implement", status, h5.message + note))
         for name, preset in presets.items():
-            h5 = check_h5(preset, curvature)
-            checks.append(
-                Check(f"h5 preset {name}", Status.OK if h5.ok else Status.WARN, h5.message)
-            )
-    _check_state(config, checks, curvature)
+            h5 = h5_policy(law, preset, turn)
+            note = "" if h5.holds or not h5.ok else f" (law {law.value} does not need it)"
+            status = Status.OK if h5.ok else Status.WARN
+            checks.append(Check(f"h5 preset {name}", status, h5.message + note))
+    _check_stability(config, presets, checks)
+    _check_state(config, checks, turn)
     _check_environment(config, checks)
     return checks
 
 
-def _check_state(config: DaemonConfig, checks: list[Check], curvature: float | None) -> None:
+def _loop_refusal(
+    config: DaemonConfig, law: LawName, implement: ImplementGeometry, gains: Gains | None = None
+) -> str | None:
+    """Why the daemon would refuse ``law`` with ``implement`` and ``gains`` (the configured)."""
+    control = config.control
+    try:
+        check_law(
+            law,
+            gains if gains is not None else control.gains,
+            implement,
+            control.rate,
+            min_damping=control.min_damping,
+        )
+    except ConfigError as err:
+        return str(err)
+    return None
+
+
+def _check_stability(
+    config: DaemonConfig, presets: Mapping[str, ImplementGeometry], checks: list[Check]
+) -> None:
+    """The configured law loaded, so its loop is acceptable: say how well damped; warn about
+    the laws and presets the daemon would refuse to select with these gains."""
+    from implementd.core.stability import analyse, settling_distance
+
+    control, implement = config.control, config.implement
+    if control.law in (LawName.PREDICTIVE, LawName.MPC):
+        text = f"{control.law.value} with Ts {implement.ts:+.2f} m: accepted"
+    else:
+        verdict = analyse(control.law, control.gains, implement)
+        settle = settling_distance(control.law, control.gains, implement)
+        text = (
+            f"{control.law.value} with Ts {implement.ts:+.2f} m: damping {verdict.damping:.2f} "
+            f"(margin {control.min_damping:.2f}), 5 % settling "
+            + (f"{settle:.1f} m" if settle is not None else "unknown")
+        )
+    checks.append(Check("stability", Status.OK, text))
+    for other in LawName:
+        if other is not control.law and (why := _loop_refusal(config, other, implement)):
+            checks.append(Check(f"stability law {other.value}", Status.WARN, why))
+    for name, preset in presets.items():
+        if why := _loop_refusal(config, control.law, preset):
+            checks.append(Check(f"stability preset {name}", Status.WARN, why))
+
+
+def _check_state(config: DaemonConfig, checks: list[Check], turn: Tightest | None) -> None:
     """What the daemon will restore over the configuration at start (law, gains, implement)."""
     from implementd.formats.state import MAX_STATE_BYTES, state_from_json
 
@@ -151,16 +206,18 @@ def _check_state(config: DaemonConfig, checks: list[Check], curvature: float | N
         )
         return
     restored = f"restored at start: law {state.law.value}, implement {_geometry(state.implement)}"
-    if curvature is not None and not (h5 := check_h5(state.implement, curvature)).ok:
-        checks.append(
-            Check(
-                "state",
-                Status.WARN,
-                f"{file}: {restored}, but the configured implement is kept: {h5.message}",
-            )
-        )
+    implement, kept = state.implement, ""
+    if turn is not None and not (h5 := h5_policy(state.law, state.implement, turn)).ok:
+        # as ControlHandler.restore: the configured implement is kept, the law and gains not
+        implement, kept = config.implement, f", but the configured implement is kept: {h5.message}"
+    why = _loop_refusal(config, state.law, implement, state.gains)
+    if why is not None:
+        message = f"{file}: ignored at start (configuration used): the saved settings: {why}"
+        checks.append(Check("state", Status.WARN, message))
     else:
-        checks.append(Check("state", Status.OK, f"{file}: {restored}"))
+        checks.append(
+            Check("state", Status.WARN if kept else Status.OK, f"{file}: {restored}{kept}")
+        )
 
 
 def _check_path(config: DaemonConfig, checks: list[Check]) -> Path | None:

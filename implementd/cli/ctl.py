@@ -346,7 +346,10 @@ def format_status(reply: Mapping[str, Any], *, compact: bool = False) -> str:
         return "\n".join(lines)
     path = reply.get("path")
     if isinstance(path, dict):
+        h5_detail = _dict(path.get("h5"))
         h5 = "H5 ok" if path.get("h5_ok") else "H5 VIOLATED"
+        if path.get("h5_ok") and h5_detail.get("holds") is False:
+            h5 = f"H5 violated (not needed by {reply.get('law')})"
         path_text = (
             f"{path.get('name', '?')} ({_num(path.get('length'), '.1f', 'm')}), "
             f"s {_num(path.get('s'), '.2f', 'm')}, {h5}"
@@ -424,6 +427,8 @@ def format_reply(command: str, reply: Mapping[str, Any]) -> str:
         for preset in reply.get("presets") or []:
             preset = _dict(preset)
             h5 = {True: "H5 ok", False: "H5 violated", None: ""}.get(preset.get("h5_ok"), "")
+            if preset.get("stable") is False:
+                h5 = f"{h5}, unstable" if h5 else "unstable"
             lines.append(
                 f"  {preset.get('name', '?'):<16} Ts {_num(preset.get('ts'), '+6.2f')} m  "
                 f"Ty {_num(preset.get('ty'), '+6.2f')} m  {h5:<11} {preset.get('description', '')}"

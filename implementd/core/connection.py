@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from types import MappingProxyType
 from typing import Final
 
@@ -441,7 +441,17 @@ class Connection:
     def request_engage(self, now: float) -> RequestResult:
         if self.sliding.estimate().fault is not None:
             self.sliding.reset()  # the operator's re-engage clears a sliding fault
-        return self.supervisor.request_engage(now)
+        result = self.supervisor.request_engage(now)
+        controller = self.controller
+        if Fault.H5_VIOLATED in result.faults and controller is not None:
+            # The supervisor knows only that H5 fails; say where, by how much, for which laws.
+            line = f"{Fault.H5_VIOLATED.value}: law {self._settings.law.value} needs H5; "
+            detail = line + controller.h5().message
+            reasons = tuple(
+                detail if r.startswith(f"{Fault.H5_VIOLATED.value}:") else r for r in result.reasons
+            )
+            result = replace(result, reasons=reasons)
+        return result
 
     def request_disengage(self, now: float) -> RequestResult:
         return self.supervisor.request_disengage(now)

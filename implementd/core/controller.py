@@ -31,7 +31,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from implementd.core.estimation import Pose2D
-from implementd.core.geometry import ImplementGeometry, check_h5, tool_point
+from implementd.core.geometry import ImplementGeometry, tool_point
 from implementd.core.laws import (
     ControlGeometry,
     Deviation,
@@ -51,6 +51,7 @@ from implementd.core.predictive import (
     predictive,
     preview_window,
 )
+from implementd.core.selection import H5Policy, h5_policy, tightest
 from implementd.core.sliding import SlidingEstimate
 from implementd.core.sliding_laws import (
     Compensation,
@@ -131,7 +132,8 @@ class Controller:
         self._tool_tracker = PathTracker(
             path, capture_distance=capture_distance + settings.implement.reach
         )
-        self._h5_ok = check_h5(settings.implement, path.max_abs_curvature).ok
+        self._tightest = tightest(path)
+        self._h5 = h5_policy(settings.law, settings.implement, self._tightest)
         self._geometry = settings.geometry
         self._last_request: float | None = None
         self._mpc: MpcLaw | None = None
@@ -144,11 +146,23 @@ class Controller:
     def settings(self) -> ControlSettings:
         return self._settings
 
+    def h5(
+        self, implement: ImplementGeometry | None = None, law: LawName | None = None
+    ) -> H5Policy:
+        """The H5 policy (core.selection) on this path for ``implement`` and ``law`` (default:
+        those in force; computed once per change)."""
+        if implement is None and law is None:
+            return self._h5
+        return h5_policy(
+            law if law is not None else self._settings.law,
+            implement if implement is not None else self._settings.implement,
+            self._tightest,
+        )
+
     def h5_ok(self, implement: ImplementGeometry | None = None) -> bool:
-        """H5 for this path with ``implement`` (default: the one in force, computed once)."""
-        if implement is None:
-            return self._h5_ok
-        return check_h5(implement, self._path.max_abs_curvature).ok
+        """False when the law in force needs H5 and ``implement`` (default: the one in force)
+        violates it on this path."""
+        return self.h5(implement).ok
 
     def apply(self, settings: ControlSettings) -> None:
         """Install new settings; they take effect at the next :meth:`tick`."""
@@ -156,7 +170,8 @@ class Controller:
             self._tool_tracker = PathTracker(
                 self._path, capture_distance=self._capture_distance + settings.implement.reach
             )
-            self._h5_ok = check_h5(settings.implement, self._path.max_abs_curvature).ok
+        if (settings.implement, settings.law) != (self._h5.implement, self._h5.law):
+            self._h5 = h5_policy(settings.law, settings.implement, self._tightest)
         self._settings = settings
         self._geometry = settings.geometry
 

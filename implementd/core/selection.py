@@ -1,24 +1,68 @@
-"""Which laws the daemon may select, given the implement and the control rate.
+"""Which laws the daemon may select, given the implement, the gains, the path and the rate.
 
-One place for the refusals that are not about a gain's range (those are in the laws' settings
-and :mod:`implementd.core.stability`): ``predictive`` needs its sampled closed loop stable with
-the implement's Ts kept (:func:`implementd.core.predictive.stability`); ``mpc`` needs its
-solve time to fit the tick budget. The solve time is the bench figure
+Theory of operation
+-------------------
+Every entry point of a setting (configuration load, ``implementd check-config``, the control
+socket's ``law``/``gains``/``geometry``/``path``, a restored state file, presets, the offline
+simulator's runs) asks this module, so they cannot disagree.
+
+Stability (:func:`check_law`). The classical family and backstepping are judged by the
+closed-loop characteristic with the implement's Ts kept (:mod:`implementd.core.stability`,
+eqs. CharClassical and CharBS: backstepping's damping scales by 1 + k_y Ts); unstable or
+below the damping margin is refused naming the gain and its limit. ``predictive`` needs its
+sampled closed loop stable with Ts kept (:func:`implementd.core.predictive.stability`);
+``mpc`` needs its solve time to fit the tick budget. The solve time is the bench figure
 (:data:`implementd.core.mpc.MPC_SOLVE_P99_S`, measured by ``scripts/bench_core.py --parts
 predictive`` on the project's machine): the daemon refuses with that figure rather than timing
 a solver at start-up. ``optimal`` is not a law at all (the offline limit of ``implementd sim``)
 and never reaches this module: the configuration and the control socket reject the name.
+
+H5 (:func:`h5_policy`, docs/h5.md). H5 is reach = sqrt(Ts^2 + Ty^2) < 1/|c| (eq. cond_TsTy).
+It is a condition of the laws that *use the implement point T*: eq. RelationEcart (y_T from
+O's deviations) and eq. DefYD (y_d) exist only inside it. So the laws that need H5 on the whole
+path are :data:`H5_LAWS` -- desired-deviation, backstepping, predictive, mpc (each refuses
+H5_VIOLATED per tick); classical and line-shift regulate O (y_d = 0 or -Ty) and run on any
+path. The path is judged by its tightest radius, 1/max|c| and the s where it occurs; a
+violation names that radius, its s, the reach and the laws concerned.
+
 Pure: no clock, no I/O.
 """
 
 from __future__ import annotations
 
-from implementd.core.geometry import ImplementGeometry
-from implementd.core.laws import LawName
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Final
+
+from implementd.core.geometry import ImplementGeometry, check_h5
+from implementd.core.laws import Gains, LawName
 from implementd.core.mpc import MPC_SOLVE_P99_S, budget_refusal
 from implementd.core.predictive import PredictiveGains, stability
+from implementd.core.stability import DEFAULT_MIN_DAMPING, check_settings
+from implementd.errors import ConfigError
 
-__all__ = ["law_refusal"]
+if TYPE_CHECKING:
+    from implementd.core.path import Path
+
+__all__ = [
+    "H5_LAWS",
+    "H5Policy",
+    "Tightest",
+    "check_law",
+    "h5_policy",
+    "law_refusal",
+    "tightest",
+]
+
+# The laws whose closed-loop characteristic core.stability models (the others: predictive's
+# sampled loop, mpc's budget).
+_MODELLED: Final = frozenset(
+    {LawName.CLASSICAL, LawName.DESIRED_DEVIATION, LawName.LINE_SHIFT, LawName.BACKSTEPPING}
+)
+# The laws that use the implement point T, hence need H5 on the whole path (module docstring).
+H5_LAWS: Final = frozenset(
+    {LawName.DESIRED_DEVIATION, LawName.BACKSTEPPING, LawName.PREDICTIVE, LawName.MPC}
+)
 
 
 def law_refusal(
@@ -29,7 +73,7 @@ def law_refusal(
     predictive: PredictiveGains | None = None,
     mpc_solve_p99: float = MPC_SOLVE_P99_S,
 ) -> str | None:
-    """Why ``law`` cannot be selected (one line naming the reason and the limit), or None."""
+    """Why ``law`` cannot be selected for a reason other than its gains, or None."""
     if law is LawName.PREDICTIVE:
         result = stability(predictive or PredictiveGains(), implement, rate)
         return None if result.ok else result.message
@@ -38,3 +82,82 @@ def law_refusal(
         if reason is not None:
             return f"{reason} (scripts/bench_core.py --parts predictive on this project's machine)"
     return None
+
+
+def check_law(
+    law: LawName,
+    gains: Gains,
+    implement: ImplementGeometry,
+    rate: float,
+    *,
+    predictive: PredictiveGains | None = None,
+    min_damping: float = DEFAULT_MIN_DAMPING,
+    mpc_solve_p99: float = MPC_SOLVE_P99_S,
+    key: str = "control",
+) -> None:
+    """Refuse ``law`` with these settings: :class:`~implementd.errors.UnstableSettingsError`
+    naming ``key.k_y``/``key.kd`` and the limit, or :class:`ConfigError` on ``key.law``."""
+    if law in _MODELLED:
+        check_settings(law, gains, implement, min_damping=min_damping, key=key)
+    reason = law_refusal(law, implement, rate, predictive=predictive, mpc_solve_p99=mpc_solve_p99)
+    if reason is not None:
+        raise ConfigError(f"{key}.law", reason)
+
+
+@dataclass(frozen=True, slots=True)
+class Tightest:
+    """Where a path turns tightest: its largest |c| (1/m) and the s (m) of that vertex."""
+
+    curvature: float
+    s: float
+
+    @property
+    def radius(self) -> float:
+        return 1.0 / self.curvature if self.curvature > 1e-9 else math.inf
+
+
+def tightest(path: Path) -> Tightest:
+    """The path's tightest turn (one pass over its vertices; call it once per path)."""
+    import numpy as np
+
+    magnitude = np.abs(path.curvature)
+    index = int(np.argmax(magnitude))
+    return Tightest(float(magnitude[index]), float(path.s[index]))
+
+
+@dataclass(frozen=True, slots=True)
+class H5Policy:
+    """H5 for one law, implement and path: ``ok`` unless the law needs H5 and it fails."""
+
+    law: LawName
+    implement: ImplementGeometry
+    tightest: Tightest
+    holds: bool  # H5 itself, whatever the law: reach < tightest radius
+    needed: bool  # the law uses T (H5_LAWS)
+
+    @property
+    def ok(self) -> bool:
+        return self.holds or not self.needed
+
+    @property
+    def message(self) -> str:
+        """One line: the reach, the tightest radius and its s, and which laws it concerns."""
+        reach = self.implement.reach
+        radius = self.tightest.radius
+        where = f" at s = {self.tightest.s:.2f} m" if math.isfinite(radius) else ""
+        radius_text = f"{radius:.3f} m" if math.isfinite(radius) else "inf (straight)"
+        head = f"implement '{self.implement.name}' reach sqrt(Ts^2 + Ty^2) = {reach:.3f} m"
+        if self.holds:
+            return f"H5 holds: {head} < tightest path radius {radius_text}{where}"
+        needing = ", ".join(law.value for law in LawName if law in H5_LAWS)
+        free = ", ".join(law.value for law in LawName if law not in H5_LAWS)
+        return (
+            f"H5 violated: {head} >= tightest path radius {radius_text}{where}: {needing} "
+            f"cannot run on this path ({free} can: they regulate the rear axle)"
+        )
+
+
+def h5_policy(law: LawName, implement: ImplementGeometry, turn: Tightest) -> H5Policy:
+    """The H5 verdict every entry point uses (module docstring; docs/h5.md)."""
+    holds = check_h5(implement, turn.curvature).ok
+    return H5Policy(law, implement, turn, holds, law in H5_LAWS)

@@ -31,6 +31,7 @@ from implementd.core.laws import (
 from implementd.core.motion_heading import MotionHeadingConfig
 from implementd.core.ranges import Range
 from implementd.core.sliding import SlidingObserverConfig
+from implementd.core.stability import DEFAULT_MIN_DAMPING
 from implementd.core.supervisor import SupervisorThresholds
 from implementd.errors import ConfigError
 from implementd.formats.presets import load_presets, resolve_preset
@@ -87,9 +88,13 @@ class ControlConfig:
     tool_error: ToolErrorSource = ToolErrorSource.FORMULA
     min_speed: float = 0.05
     slip_compensation: bool = False  # extended-model laws once the sliding observer converged
+    # Smallest closed-loop damping ratio accepted (core.stability; 0: only stability itself).
+    min_damping: float = DEFAULT_MIN_DAMPING
 
     # The control rate the daemon and the simulator accept (gains: Gains.RANGES).
-    RANGES: ClassVar[Mapping[str, Range]] = MappingProxyType({"rate": Range(10.0, 100.0, "Hz")})
+    RANGES: ClassVar[Mapping[str, Range]] = MappingProxyType(
+        {"rate": Range(10.0, 100.0, "Hz"), "min_damping": Range(0.0, 0.9, "")}
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -337,12 +342,11 @@ def _law(table: Table) -> LawName:
 
 
 def _check_law_selectable(control: ControlConfig, implement: ImplementGeometry) -> None:
-    """predictive: its sampled loop must be stable (Ts kept); mpc: its solve must fit the tick."""
-    from implementd.core.selection import law_refusal
+    """The configured law's closed loop with Ts kept (core.selection.check_law): a refusal
+    names ``control.k_y``, ``control.kd`` or ``control.law`` and the limit."""
+    from implementd.core.selection import check_law
 
-    reason = law_refusal(control.law, implement, control.rate)
-    if reason is not None:
-        raise ConfigError("control.law", reason)
+    check_law(control.law, control.gains, implement, control.rate, min_damping=control.min_damping)
 
 
 def _parse_isobus(table: Table) -> IsobusSettings:
@@ -405,6 +409,9 @@ def _parse_control(table: Table) -> ControlConfig:
         ),
         min_speed=table.number("min_speed", 0.05, low=0.0, low_open=True, high=5.0, unit="m/s"),
         slip_compensation=table.boolean("slip_compensation", False),
+        min_damping=table.number(
+            "min_damping", DEFAULT_MIN_DAMPING, within=ControlConfig.RANGES["min_damping"]
+        ),
     )
 
 

@@ -6,7 +6,8 @@ Theory of operation
 :class:`~implementd.core.connection.Connection`. It never raises, whatever the bytes, and it never
 blocks: it runs on the daemon's event loop *between* control ticks, so a change it makes is seen
 whole by the next tick. Law, gains and implement geometry are validated first (types, ranges,
-H5 against the loaded path's largest |c|), then one new frozen
+the closed loop's stability with Ts kept and H5 on the loaded path's tightest turn for the
+law in force, both by :mod:`implementd.core.selection`), then one new frozen
 :class:`~implementd.core.controller.ControlSettings` is built and installed with a single
 ``core.apply_settings`` call. A rejected change leaves the settings exactly as they were, and the
 reply says why.
@@ -45,17 +46,13 @@ from typing import Any, Final
 
 from implementd.core.connection import Connection
 from implementd.core.controller import ControlSettings
-from implementd.core.geometry import ImplementGeometry, check_h5, tool_lateral_local_circle
-from implementd.core.laws import (
-    BacksteppingGains,
-    ClassicalGains,
-    Gains,
-    LawName,
-    theoretical_settling_distance,
-)
+from implementd.core.geometry import ImplementGeometry, tool_lateral_local_circle
+from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
 from implementd.core.path import Path
+from implementd.core.selection import H5Policy, check_law, h5_policy, tightest
+from implementd.core.stability import settling_distance
 from implementd.core.supervisor import Fault, Mode
-from implementd.errors import ImplementdError
+from implementd.errors import ConfigError, ImplementdError, UnstableSettingsError
 from implementd.formats.presets import MAX_DESCRIPTION, valid_preset_name
 from implementd.formats.state import PersistedState
 
@@ -92,6 +89,7 @@ class ErrorCode(StrEnum):
     UNKNOWN_LAW = "unknown_law"
     UNKNOWN_PRESET = "unknown_preset"
     H5_VIOLATED = "h5_violated"
+    UNSTABLE = "unstable"
     WOULD_FAULT = "would_fault"
     REFUSED = "refused"
     NOT_WHILE_ENGAGED = "not_while_engaged"
@@ -379,18 +377,33 @@ def _law_effect(law: LawName, implement: ImplementGeometry) -> str:
     return "regulates the implement point T onto the path (straights and curves)"
 
 
-def _settling(law: LawName, gains: Gains) -> float | None:
-    """Linearised 5 % settling distance (m) from a 1 m error for the active law."""
-    if law is LawName.BACKSTEPPING:
-        kp = gains.backstepping.k_theta * gains.backstepping.k_y
-        kd = gains.backstepping.k_theta
-    else:
-        kp, kd = gains.classical.kp, gains.classical.kd
+def _settling(law: LawName, gains: Gains, implement: ImplementGeometry) -> float | None:
+    """5 % settling distance (m) from a 1 m error for the active law, Ts kept (eq. CharBS,
+    core.stability); None for the laws it does not model (predictive, mpc) or unstable."""
     try:
-        distance = theoretical_settling_distance(kp, kd)
+        distance = settling_distance(law, gains, implement)
     except (ImplementdError, ArithmeticError, ValueError):
         return None
-    return distance if math.isfinite(distance) else None
+    return distance if distance is not None and math.isfinite(distance) else None
+
+
+def _h5_view(h5: H5Policy) -> dict[str, object]:
+    radius = h5.tightest.radius
+    return {
+        "ok": h5.ok,
+        "holds": h5.holds,
+        "needed": h5.needed,
+        "reach": h5.implement.reach,
+        "min_radius": radius if math.isfinite(radius) else None,
+        "at_s": h5.tightest.s if math.isfinite(radius) else None,
+        "message": h5.message,
+    }
+
+
+def _h5_rejection(h5: H5Policy, hint: str = "") -> _RejectedError:
+    return _RejectedError(
+        ErrorCode.H5_VIOLATED, f"law {h5.law.value} needs H5: {h5.message}{hint}", _h5_view(h5)
+    )
 
 
 def _path_view(core: Connection) -> dict[str, object] | None:
@@ -399,14 +412,16 @@ def _path_view(core: Connection) -> dict[str, object] | None:
         return None
     path = controller.path
     snap = core.snapshot
-    h5 = check_h5(core.settings.implement, path.max_abs_curvature)
+    h5 = controller.h5()
+    radius = h5.tightest.radius
     return {
         "name": path.name,
         "length": path.length,
         "s": snap.s if snap is not None else None,
         "max_abs_curvature": path.max_abs_curvature,
-        "min_radius": h5.min_radius if math.isfinite(h5.min_radius) else None,
+        "min_radius": radius if math.isfinite(radius) else None,
         "h5_ok": h5.ok,
+        "h5": _h5_view(h5),
     }
 
 
@@ -575,13 +590,21 @@ class ControlHandler:
         )
         controller = self.core.controller
         if controller is not None:
-            h5 = check_h5(state.implement, controller.path.max_abs_curvature)
+            h5 = controller.h5(state.implement, state.law)
             if not h5.ok:
                 candidate = replace(candidate, implement=current.implement)
                 message = (
                     f"restored law {state.law.value} and gains from {self.state_file}; kept the "
                     f"configured implement {current.implement.name}: {h5.message}"
                 )
+        refusal = self._refusal(candidate)
+        if refusal is not None:
+            # Saved by an older version or with other limits: never install an unstable loop.
+            return RestoreOutcome(
+                False,
+                f"kept the configured law, gains and implement; the saved ones in "
+                f"{self.state_file} are refused: {refusal.message}",
+            )
         self.core.apply_settings(candidate)
         return RestoreOutcome(True, message)
 
@@ -727,11 +750,10 @@ class ControlHandler:
             ) from None
         old = self.core.settings
         new = replace(old, law=law)
-        from implementd.core.selection import law_refusal
-
-        refusal = law_refusal(law, new.implement, self.control_rate, predictive=new.predictive)
-        if refusal is not None:
-            raise _RejectedError(ErrorCode.REFUSED, f"law {law.value}: {refusal}")
+        self._check_loop(new, f"law {law.value}")
+        controller = self.core.controller
+        if controller is not None and not (h5 := controller.h5(law=law)).ok:
+            raise _h5_rejection(h5)
         self.core.apply_settings(new)
         return self._persist(
             new,
@@ -780,6 +802,7 @@ class ControlHandler:
             raise _RejectedError(ErrorCode.OUT_OF_RANGE, str(err)) from None
         gains = Gains(classical=classical, backstepping=backstepping)
         new = replace(old, gains=gains)
+        self._check_loop(new, "gains")
         self.core.apply_settings(new)
         return self._persist(
             new,
@@ -787,8 +810,8 @@ class ControlHandler:
                 "gains": {"old": current, "new": _gains_view(gains)},
                 "settling_distance": {
                     "law": old.law.value,
-                    "old": _settling(old.law, old.gains),
-                    "new": _settling(old.law, gains),
+                    "old": _settling(old.law, old.gains, old.implement),
+                    "new": _settling(old.law, gains, old.implement),
                 },
             },
         )
@@ -799,19 +822,11 @@ class ControlHandler:
         controller = self.core.controller
         h5_view: dict[str, object] | None = None
         if controller is not None:
-            h5 = check_h5(geometry, controller.path.max_abs_curvature)
-            h5_view = {
-                "ok": h5.ok,
-                "reach": h5.reach,
-                "min_radius": h5.min_radius if math.isfinite(h5.min_radius) else None,
-                "message": h5.message,
-            }
+            h5 = controller.h5(geometry)
+            h5_view = _h5_view(h5)
             if not h5.ok:
-                raise _RejectedError(
-                    ErrorCode.H5_VIOLATED,
-                    h5.message,
-                    {"reach": h5.reach, "min_radius": h5.min_radius},
-                )
+                raise _h5_rejection(h5)
+        self._check_loop(replace(old, implement=geometry), "geometry")
         preview = self._tool_preview(old, geometry)
         limit = self.core.config.supervisor.max_tool_lateral
         if (
@@ -906,6 +921,7 @@ class ControlHandler:
     def _presets(self, fields: _Fields, now: float) -> dict[str, object]:
         fields.finish()
         controller = self.core.controller
+        settings = self.core.settings
         return {
             "presets": [
                 {
@@ -914,6 +930,8 @@ class ControlHandler:
                     "ts": preset.ts,
                     "ty": preset.ty,
                     "h5_ok": controller.h5_ok(preset) if controller is not None else None,
+                    # the law and gains in force with this implement (core.selection)
+                    "stable": self._refusal(replace(settings, implement=preset)) is None,
                 }
                 for _, preset in sorted(self.presets.items())
             ],
@@ -959,18 +977,40 @@ class ControlHandler:
                 ErrorCode.NOT_WHILE_ENGAGED,
                 "engaged while the path was loading: the old path stays; disengage, then load",
             )
-        h5 = check_h5(self.core.settings.implement, path.max_abs_curvature)
+        settings = self.core.settings
+        h5 = h5_policy(settings.law, settings.implement, tightest(path))
         if not h5.ok:
-            raise _RejectedError(
-                ErrorCode.H5_VIOLATED,
-                f"{h5.message}; select another implement first",
-                {"reach": h5.reach, "min_radius": h5.min_radius},
-            )
+            raise _h5_rejection(h5, "; select another implement or law first")
         try:
             self.core.load_path(path)
         except ImplementdError as err:  # pragma: no cover - the datum was checked above
             raise _RejectedError(ErrorCode.PATH_INVALID, str(err)) from None
         return {"path": _path_view(self.core)}
+
+    # -- validation ---------------------------------------------------------------------------
+
+    def _refusal(self, settings: ControlSettings) -> _RejectedError | None:
+        """Why ``settings`` may not be installed (core.selection.check_law), or None."""
+        try:
+            check_law(
+                settings.law,
+                settings.gains,
+                settings.implement,
+                self.control_rate,
+                predictive=settings.predictive,
+                min_damping=self.core.config.control.min_damping,
+            )
+        except UnstableSettingsError as err:
+            details = {"key": err.key.rpartition(".")[2], "limit": err.limit}
+            return _RejectedError(ErrorCode.UNSTABLE, err.reason, details)
+        except ConfigError as err:
+            return _RejectedError(ErrorCode.REFUSED, err.reason)
+        return None
+
+    def _check_loop(self, settings: ControlSettings, what: str) -> None:
+        refusal = self._refusal(settings)
+        if refusal is not None:
+            raise _RejectedError(refusal.code, f"{what}: {refusal.message}", refusal.details)
 
     # -- persistence --------------------------------------------------------------------------
 
