@@ -48,6 +48,7 @@ def write_config(
     implement: str = 'ts = -2.5\nty = -0.5\nname = "rear-weeder"',
     extra: str = "",
     presets: bool = True,
+    control: str = "",
 ) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     if presets and not (folder / "implements").exists():
@@ -64,6 +65,7 @@ channel = "check"
 dbc = "{dbc}"
 [control]
 socket = ""
+{control}
 [implement]
 {implement}
 [path]
@@ -217,7 +219,7 @@ def test_saved_state_is_reported_with_its_h5(tmp_path: Path) -> None:
     document = {
         "format": "implementd-state",
         "version": 1,
-        "law": "classical",
+        "law": "backstepping",
         "gains": {"k_y": 0.21, "k_theta": 0.63, "kp": 0.1323, "kd": 0.63},
         "implement": {"name": "rear-weeder", "description": "", "ts": -2.5, "ty": -0.5},
     }
@@ -226,8 +228,25 @@ def test_saved_state_is_reported_with_its_h5(tmp_path: Path) -> None:
     assert status == 0
     saved = line(report, "state")
     assert saved.startswith("WARN")
-    assert "law classical" in saved
+    assert "law backstepping" in saved
     assert "configured implement is kept" in saved
+    assert "at s = " in saved
+    # classical regulates the rear axle and does not need H5 (core.selection.h5_policy): the
+    # saved implement is restored with it
+    state.write_text(json.dumps({**document, "law": "classical"}))
+    saved = line(check(file)[1], "state")
+    assert saved.startswith("OK"), saved
+    assert "law classical" in saved
+    # saved gains the daemon would refuse for the saved law and implement: all ignored
+    hoe = {"name": "inter-row-hoe", "description": "", "ts": -1.6, "ty": 0.0}  # H5 holds
+    unstable = {**document, "gains": {**document["gains"], "k_y": 1.0}, "implement": hoe}
+    state.write_text(json.dumps({**unstable, "implement": {**hoe, "ts": 0.5}}))
+    assert line(check(file)[1], "state").startswith("OK")  # a front implement only adds damping
+    state.write_text(json.dumps(unstable))
+    saved = line(check(file)[1], "state")
+    assert saved.startswith("WARN")
+    assert "ignored at start" in saved
+    assert "k_y 1 with Ts -1.6 m: unstable, backstepping needs k_y < 0.62 /m" in saved
     state.write_text("{broken")
     assert "ignored at start" in line(check(file)[1], "state")
 
@@ -265,8 +284,13 @@ def test_h5_status_follows_reach_against_the_tightest_radius(
 ) -> None:
     folder = tmp_path_factory.mktemp("h5")
     path_file = write_path(folder / "p.csv", radius=radius)
+    # k_y 0.1 keeps backstepping well damped for every Ts drawn (-1/k_y = -10 m): only H5 varies
     file = write_config(
-        folder, path_file=path_file, implement=f"ts = {ts!r}\nty = {ty!r}", presets=False
+        folder,
+        path_file=path_file,
+        implement=f"ts = {ts!r}\nty = {ty!r}",
+        presets=False,
+        control="k_y = 0.1",
     )
     config = load_config(file)
     checks = {c.name: c for c in check_config(config)}
@@ -277,3 +301,105 @@ def test_h5_status_follows_reach_against_the_tightest_radius(
     assert f"{reach:.3f} m" in active.message
     report = format_report(list(checks.values()))
     assert ("FAIL" in report) == (active.status is Status.FAIL)
+
+
+# -- issue 10: stability with Ts kept, and one H5 policy ----------------------------------------
+
+
+def test_unstable_gains_fail_the_load_with_one_line_naming_the_key_and_the_limit(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The issue's case: k_y 1.0 with the rear weeder (Ts -2.5 m) was silently accepted."""
+    from implementd.cli import main
+
+    file = write_config(tmp_path, control="k_y = 1.0")
+    status, report = check(file)
+    assert status == 2
+    assert report == ""
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1
+    assert error.startswith(
+        "implementd: error: control.k_y: k_y 1 with Ts -2.5 m: unstable, backstepping needs "
+        "k_y < 0.40 /m"
+    )
+    # the daemon refuses to start the same way, before opening anything
+    assert main(["run", "--config", str(file)]) == 2
+    assert capsys.readouterr().err == error
+
+
+def test_the_damping_margin_is_configurable_and_named_in_the_refusal(tmp_path: Path) -> None:
+    # k_y 0.3 with Ts -2.5 m: stable (1 + k_y Ts = 0.25 > 0) but zeta = 0.18 < 0.2
+    status, _ = check(write_config(tmp_path / "a", control="k_y = 0.3"))
+    assert status == 2
+    with pytest.raises(ValueError, match=r"control\.k_y: .*damping 0\.18 below the margin 0\.20"):
+        load_config(write_config(tmp_path / "a", control="k_y = 0.3"))
+    status, report = check(write_config(tmp_path / "b", control="k_y = 0.3\nmin_damping = 0.15"))
+    assert status == 0, report
+    assert "damping 0.18 (margin 0.15)" in line(report, "stability active law")
+    # the classical family's kd: y'' + kd y' + kp y = 0, zeta = kd / (2 sqrt(kp))
+    with pytest.raises(
+        ValueError, match=r"control\.kd: kd 0\.1 with kp 1 /m\^2: .* needs kd > 0\.4"
+    ):
+        load_config(write_config(tmp_path / "c", control='law = "classical"\nkp = 1.0\nkd = 0.1'))
+
+
+def test_check_config_reports_the_ts_aware_settling_and_warns_of_other_laws(
+    tmp_path: Path,
+) -> None:
+    # classical runs with these gains, backstepping would not: a warning naming the limit
+    file = write_config(tmp_path, control='law = "classical"\nk_y = 1.0\nkp = 0.63\nkd = 1.2')
+    status, report = check(file)
+    assert status == 0, report
+    assert line(report, "stability active law").startswith("OK")
+    assert "classical with Ts -2.50 m" in line(report, "stability active law")
+    warned = line(report, "stability law backstepping")
+    assert warned.startswith("WARN")
+    assert "k_y 1 with Ts -2.5 m: unstable, backstepping needs k_y < 0.40 /m" in warned
+    # the paper's setting: zeta 0.41 and 20.6 m (laws.py docstring), not 0.87 and 10.4 m
+    status, report = check(write_config(tmp_path / "paper"))
+    assert "damping 0.41 (margin 0.20), 5 % settling 20.6 m" in line(report, "stability active law")
+
+
+def test_a_preset_that_would_make_the_loop_unstable_is_a_warning(tmp_path: Path) -> None:
+    file = write_config(tmp_path, control="k_y = 0.35")  # front-hoe active: more damping
+    file.write_text(file.read_text().replace('ts = -2.5\nty = -0.5\nname = "rear-weeder"', ""))
+    file.write_text(
+        file.read_text().replace("[implement]\n", '[implement]\npreset = "front-hoe"\n')
+    )
+    status, report = check(file)
+    assert status == 0, report
+    weeder = line(report, "stability preset rear-weeder")
+    assert weeder.startswith("WARN")
+    assert "k_y 0.35 with Ts -2.5 m: unstable" not in weeder  # 1 + 0.35 (-2.5) > 0: stable
+    assert "below the margin 0.20" in weeder
+    assert "stability preset front-hoe" not in report
+
+
+@pytest.mark.parametrize(
+    ("law", "status"),
+    [
+        ("classical", Status.WARN),
+        ("line-shift", Status.WARN),
+        ("desired-deviation", Status.FAIL),
+        ("backstepping", Status.FAIL),
+    ],
+)
+def test_one_h5_policy_tight_path_fails_only_the_laws_that_need_h5(
+    tmp_path: Path, law: str, status: Status
+) -> None:
+    """The issue's path: tightest radius 2.4 m, the rear weeder's reach 2.55 m."""
+    path_file = write_path(tmp_path / "tight.csv", radius=2.4)
+    file = write_config(tmp_path, path_file=path_file, control=f'law = "{law}"')
+    code, report = check(file)
+    assert code == (1 if status is Status.FAIL else 0), report
+    active = line(report, "h5 active implement")
+    assert active.startswith(status.value)
+    numbers = re.search(
+        r"sqrt\(Ts\^2 \+ Ty\^2\) = 2\.550 m >= smallest path radius 1/\|c\| = ([0-9.]+) m "
+        r"at s = ([0-9.]+) m",
+        active,
+    )
+    assert numbers is not None, active
+    assert float(numbers[1]) == pytest.approx(2.4, rel=0.01)
+    assert 20.0 <= float(numbers[2]) <= 20.0 + 2.4 * math.pi / 2  # on the arc
+    assert "desired-deviation, backstepping, predictive, mpc cannot run on this path" in active

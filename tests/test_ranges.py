@@ -94,7 +94,7 @@ def test_the_declarations() -> None:
     assert all(r.low == 0.0 and r.low_open for r in Gains.RANGES.values())
     assert set(ImplementGeometry.RANGES) == {"ts", "ty"}
     assert set(ControlGeometry.RANGES) == {"wheelbase"}
-    assert set(ControlConfig.RANGES) == {"rate"}
+    assert set(ControlConfig.RANGES) == {"rate", "min_damping"}
 
 
 def _bounds(r: Range) -> list[tuple[float, bool]]:
@@ -141,9 +141,12 @@ def _accepts(read: Any, *args: Any) -> bool:
 @pytest.mark.parametrize("key", GAIN_KEYS)
 def test_gains_bounds_in_config_and_state(key: str) -> None:
     for value, accepted in _bounds(Gains.RANGES[key]):
-        # classical gains default to the backstepping match: give both so only `key` varies
-        control = {"kp": 0.1323, "kd": 0.63, key: value}
-        assert _accepts(_config, {"control": control}) is accepted, (key, value)
+        # classical gains default to the backstepping match: give both so only `key` varies.
+        # The range alone is under test: Ts = 0 and no damping margin keep every positive gain
+        # stable (core.stability), so the stability check refuses none of them.
+        control = {"kp": 0.1323, "kd": 0.63, "min_damping": 0.0, key: value}
+        tables = {"control": control, "implement": {"ts": 0.0}}
+        assert _accepts(_config, tables) is accepted, (key, value)
         assert _accepts(_state, {key: value}) is accepted, (key, value)
 
 
@@ -151,7 +154,11 @@ def test_gains_bounds_in_config_and_state(key: str) -> None:
 def test_implement_bounds_in_config_state_presets_and_scenarios(key: str, tmp_path: Path) -> None:
     for value, accepted in _bounds(ImplementGeometry.RANGES[key]):
         other = {"ts": -2.5, "ty": -0.5}
-        assert _accepts(_config, {"implement": {**other, key: value}}) is accepted, value
+        # The range alone is under test: classical's loop does not contain Ts (core.stability),
+        # so no Ts is refused for stability (backstepping's would be beyond -1/k_y).
+        classical = {"law": "classical"}
+        tables = {"control": classical, "implement": {**other, key: value}}
+        assert _accepts(_config, tables) is accepted, value
         assert _accepts(_state, {}, *{**other, key: value}.values()) is accepted, value
         preset = tmp_path / "x.toml"
         fields = {**other, key: value}
@@ -162,6 +169,7 @@ def test_implement_bounds_in_config_state_presets_and_scenarios(key: str, tmp_pa
         scenario.write_text(
             'name = "s"\n[path]\nspacing = 0.1\n[[path.segments]]\nname = "L"\nkind = "straight"\n'
             f"length = 50.0\n[implement]\n{key} = {value!r}\n"
+            '[[runs]]\nlaw = "classical"\n'
         )
         assert _accepts(load_scenario, scenario) is accepted, value
 

@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, TextIO
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import Gains, LawName
 from implementd.core.selection import Tightest, check_law, h5_policy, tightest
-from implementd.errors import ConfigError, ImplementdError
+from implementd.errors import ConfigError, ImplementdError, UnstableSettingsError
 from implementd.formats.presets import load_presets
 
 if TYPE_CHECKING:
@@ -138,7 +138,7 @@ def check_config(config: DaemonConfig) -> list[Check]:
 
 def _loop_refusal(
     config: DaemonConfig, law: LawName, implement: ImplementGeometry, gains: Gains | None = None
-) -> str | None:
+) -> ConfigError | None:
     """Why the daemon would refuse ``law`` with ``implement`` and ``gains`` (the configured)."""
     control = config.control
     try:
@@ -150,7 +150,7 @@ def _loop_refusal(
             min_damping=control.min_damping,
         )
     except ConfigError as err:
-        return str(err)
+        return err
     return None
 
 
@@ -172,13 +172,15 @@ def _check_stability(
             f"(margin {control.min_damping:.2f}), 5 % settling "
             + (f"{settle:.1f} m" if settle is not None else "unknown")
         )
-    checks.append(Check("stability", Status.OK, text))
+    checks.append(Check("stability active law", Status.OK, text))
     for other in LawName:
-        if other is not control.law and (why := _loop_refusal(config, other, implement)):
-            checks.append(Check(f"stability law {other.value}", Status.WARN, why))
+        # only the gains' verdicts: mpc's tick budget is not about this configuration's gains
+        why = _loop_refusal(config, other, implement) if other is not control.law else None
+        if isinstance(why, UnstableSettingsError):
+            checks.append(Check(f"stability law {other.value}", Status.WARN, str(why)))
     for name, preset in presets.items():
         if why := _loop_refusal(config, control.law, preset):
-            checks.append(Check(f"stability preset {name}", Status.WARN, why))
+            checks.append(Check(f"stability preset {name}", Status.WARN, str(why)))
 
 
 def _check_state(config: DaemonConfig, checks: list[Check], turn: Tightest | None) -> None:

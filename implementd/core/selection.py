@@ -142,18 +142,16 @@ class H5Policy:
     @property
     def message(self) -> str:
         """One line: the reach, the tightest radius and its s, and which laws it concerns."""
-        reach = self.implement.reach
-        radius = self.tightest.radius
-        where = f" at s = {self.tightest.s:.2f} m" if math.isfinite(radius) else ""
-        radius_text = f"{radius:.3f} m" if math.isfinite(radius) else "inf (straight)"
-        head = f"implement '{self.implement.name}' reach sqrt(Ts^2 + Ty^2) = {reach:.3f} m"
+        text = check_h5(self.implement, self.tightest.curvature).message
+        if math.isfinite(self.tightest.radius):
+            text += f" at s = {self.tightest.s:.2f} m"
         if self.holds:
-            return f"H5 holds: {head} < tightest path radius {radius_text}{where}"
+            return text
         needing = ", ".join(law.value for law in LawName if law in H5_LAWS)
         free = ", ".join(law.value for law in LawName if law not in H5_LAWS)
         return (
-            f"H5 violated: {head} >= tightest path radius {radius_text}{where}: {needing} "
-            f"cannot run on this path ({free} can: they regulate the rear axle)"
+            f"{text}: {needing} cannot run on this path ({free} can: they regulate the rear "
+            "axle and do not need H5)"
         )
 
 

@@ -15,7 +15,9 @@ exactly there: y_O = tool_offset - Ts sin(h) - Ty cos(h) (y_O = tool_offset - Ty
 
 ``[[runs]]`` lists the runs (law and implement geometry each); ``[sweep]`` multiplies them over a
 list of Ts values. Every key is checked: an unknown, mistyped or out-of-range key fails the load
-with the key named.
+with the key named, and so does a run the daemon would refuse (:func:`check_run`: the law's
+closed loop with Ts kept below ``control.min_damping``, or H5 failing on the path for a law that
+needs it; :mod:`implementd.core.selection`).
 """
 
 from __future__ import annotations
@@ -33,8 +35,10 @@ from implementd.core.estimation import LeverArm
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import BacksteppingGains, ClassicalGains, ControlGeometry, Gains, LawName
 from implementd.core.path import Path
+from implementd.core.selection import Tightest, check_law, h5_policy, tightest
 from implementd.core.sliding import SlidingObserverConfig
-from implementd.errors import ScenarioError
+from implementd.core.stability import DEFAULT_MIN_DAMPING
+from implementd.errors import ConfigError, ScenarioError
 from implementd.formats.config import ControlConfig, parse_sliding
 from implementd.formats.tomlread import Table, load_toml
 from implementd.io.files import load_path
@@ -189,6 +193,7 @@ class Scenario:
     daemon: DaemonLimits = field(default_factory=DaemonLimits)
     slip_compensation: bool = False
     sliding: SlidingObserverConfig | None = None
+    min_damping: float = DEFAULT_MIN_DAMPING  # control.min_damping, as the daemon's
 
     def segment_at(self, s: float) -> str:
         return self.segment_object_at(s).name if self.segments else ""
@@ -371,6 +376,9 @@ def load_scenario(file: str | FilePath) -> Scenario:
     end_margin = ct.number("end_margin", 1.0, low=0.0, high=100.0, unit="m")
     acceleration = ct.number("acceleration", 0.5, low=0.0, low_open=True, high=10.0, unit="m/s^2")
     slip_compensation = ct.boolean("slip_compensation", False)
+    min_damping = ct.number(
+        "min_damping", DEFAULT_MIN_DAMPING, within=ControlConfig.RANGES["min_damping"]
+    )
     ct.finish()
 
     start_table = root.table("start")
@@ -388,7 +396,7 @@ def load_scenario(file: str | FilePath) -> Scenario:
     root.finish()
     if not runs:
         raise ScenarioError("runs", "the scenario defines no run")
-    return Scenario(
+    scenario = Scenario(
         name=name,
         description=description,
         path=path,
@@ -414,7 +422,32 @@ def load_scenario(file: str | FilePath) -> Scenario:
         daemon=daemon,
         slip_compensation=slip_compensation,
         sliding=sliding,
+        min_damping=min_damping,
     )
+    turn = tightest(path)
+    for run in scenario.runs:
+        check_run(scenario, run, turn)
+    return scenario
+
+
+def check_run(scenario: Scenario, run: Run, turn: Tightest | None = None) -> None:
+    """Refuse a run the daemon would refuse, before anything runs: its law's closed loop with
+    the scenario's gains and the run's Ts (core.selection.check_law, the key named), and H5 on
+    the path for a law that needs it. ``turn``: the path's tightest turn, when known."""
+    label = f"run {run.law.value} with Ts {run.implement.ts:+.2f} m, Ty {run.implement.ty:+.2f} m"
+    try:
+        check_law(
+            run.law,
+            scenario.gains,
+            run.implement,
+            scenario.control_rate,
+            min_damping=scenario.min_damping,
+        )
+    except ConfigError as err:
+        raise ScenarioError(err.key, f"{err.reason} ({label})") from err
+    h5 = h5_policy(run.law, run.implement, turn if turn is not None else tightest(scenario.path))
+    if not h5.ok:
+        raise ScenarioError("path", f"law {run.law.value} needs H5: {h5.message} ({label})")
 
 
 SEGMENT_KINDS = ("straight", "arc", "clothoid", "profile")
