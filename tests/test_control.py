@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path as FilePath
@@ -21,6 +22,7 @@ from implementd.core.geodesy import Datum
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import LawName
 from implementd.core.path import Path
+from implementd.core.stability import settling_distance
 from implementd.core.supervisor import Mode
 from implementd.errors import PathError
 from implementd.formats.config import DaemonConfig, load_config
@@ -359,29 +361,34 @@ def test_unknown_law_changes_nothing(tmp_path: FilePath) -> None:
 
 def test_partial_gains_keep_the_others(tmp_path: FilePath) -> None:
     world = World(tmp_path).ready()
-    reply = world.ask(cmd="gains", k_y=0.3)
+    reply = world.ask(cmd="gains", k_y=0.25)
     assert reply["ok"]
     assert reply["gains"]["old"]["k_y"] == 0.21
     assert reply["gains"]["new"] == pytest.approx(
-        {"k_y": 0.3, "k_theta": 0.63, "kp": 0.63 * 0.21, "kd": 0.63}
+        {"k_y": 0.25, "k_theta": 0.63, "kp": 0.63 * 0.21, "kd": 0.63}
     )
     gains = world.core.settings.gains
-    assert gains.backstepping.k_y == 0.3
+    assert gains.backstepping.k_y == 0.25
     assert gains.classical.kp == pytest.approx(0.1323)
-    # Backstepping, linearised: y'' + k_theta y' + k_theta k_y y = 0; a stiffer k_y settles
-    # sooner (0.21 -> 0.3 at the same k_theta; zeta drops from 0.87 to 0.72).
+    # Backstepping with Ts kept (eq. CharBS): y'' + k_theta (1 + k_y Ts) y' + k_theta k_y y = 0;
+    # with the rear weeder's Ts = -2.5 m the damping is 0.41, the 5 % distance 20.6 m (laws.py
+    # docstring), not the 10.4 m of the paper's Ts-free model.
     settling = reply["settling_distance"]
     assert settling["law"] == "backstepping"
-    assert settling["old"] == pytest.approx(10.41, abs=0.01)  # laws.py docstring: 5 % band
-    assert settling["new"] < settling["old"]
+    assert settling["old"] == pytest.approx(20.6, abs=0.05)
+    implement = world.core.settings.implement
+    assert settling["new"] == pytest.approx(
+        settling_distance(LawName.BACKSTEPPING, gains, implement), abs=1e-9
+    )
 
 
 def test_match_classical_sets_kp_kd_from_backstepping(tmp_path: FilePath) -> None:
     world = World(tmp_path).ready()
-    reply = world.ask(cmd="gains", k_y=0.4, k_theta=1.2, match_classical=True)
+    # (k_y 0.4 with Ts -2.5 m is the stability limit itself, 1 + k_y Ts = 0: refused)
+    reply = world.ask(cmd="gains", k_y=0.25, k_theta=1.2, match_classical=True)
     assert reply["ok"]
     assert reply["gains"]["new"] == pytest.approx(
-        {"k_y": 0.4, "k_theta": 1.2, "kp": 0.48, "kd": 1.2}
+        {"k_y": 0.25, "k_theta": 1.2, "kp": 0.3, "kd": 1.2}
     )
 
 
@@ -515,8 +522,10 @@ def test_h5_violation_is_rejected_and_changes_nothing(tmp_path: FilePath) -> Non
     assert world.core.settings is before
     assert world.core.controller is not None
     assert world.core.controller.settings is before
-    # Just inside the smallest radius is fine.
-    reply = world.ask(cmd="geometry", ts=-(1.0 / max_c) + 0.05, ty=0.0)
+    assert "at s = " in reply["error"]["message"]  # where the path turns tightest
+    # Just inside the smallest radius is fine (sideways: Ts = -3.95 m would make backstepping
+    # with k_y 0.21 unstable, 1 + k_y Ts = 0.17, which is refused on its own).
+    reply = world.ask(cmd="geometry", ts=0.0, ty=-(1.0 / max_c) + 0.05)
     assert reply["ok"]
     assert reply["h5"]["ok"] is True
 
@@ -525,7 +534,8 @@ def test_geometry_without_a_path_skips_h5(tmp_path: FilePath) -> None:
     config = make_config(tmp_path)
     core = Connection(config, DbcVehicle(load_protocol(config.can.dbc)), None)
     handler = ControlHandler(core, PRESETS, state_file=None)
-    raw = handler.handle_line(b'{"cmd":"geometry","ts":-15,"ty":3}', 0.0)
+    # (a front implement: Ts = -15 m would make backstepping unstable, refused on its own)
+    raw = handler.handle_line(b'{"cmd":"geometry","ts":15,"ty":3}', 0.0)
     assert isinstance(raw, bytes)  # no state file: nothing to persist, no effect
     reply = json.loads(raw)
     assert reply["ok"]
@@ -697,7 +707,8 @@ def test_h5_is_checked_against_the_geometry_at_completion(tmp_path: FilePath) ->
     before = world.core.controller
     pending = world.handler.handle_line(line(cmd="path", file="/p/curve"), world.now)
     assert isinstance(pending, Pending)
-    assert world.ask(cmd="geometry", ts=-6.0, ty=0.0)["ok"]  # fine on the straight loaded now
+    # fine on the straight loaded now (sideways: Ts = -6 m would make backstepping unstable)
+    assert world.ask(cmd="geometry", ts=0.0, ty=-6.0)["ok"]
     reply = json.loads(world.handler.complete(pending, PathLoaded(curved_path(4.0)), 0.0))
     assert error_code(reply) == "h5_violated"
     assert world.core.controller is before
@@ -706,11 +717,11 @@ def test_h5_is_checked_against_the_geometry_at_completion(tmp_path: FilePath) ->
 def test_a_change_is_installed_at_once_and_persisted_by_its_effect(tmp_path: FilePath) -> None:
     store = StateStore(tmp_path / "state.json")
     world = World(tmp_path, state_store=store)
-    pending = world.handler.handle_line(line(id=3, cmd="gains", k_y=0.3), world.now)
+    pending = world.handler.handle_line(line(id=3, cmd="gains", k_y=0.25), world.now)
     assert isinstance(pending, Pending)
     assert isinstance(pending.effect, PersistState)
     installed = world.core.settings
-    assert installed.gains.backstepping.k_y == 0.3  # the next tick uses it already
+    assert installed.gains.backstepping.k_y == 0.25  # the next tick uses it already
     assert pending.effect.state.gains == installed.gains
     assert pending.effect.state.implement == installed.implement
     assert not store.path.exists()  # nothing written on the loop
@@ -718,7 +729,7 @@ def test_a_change_is_installed_at_once_and_persisted_by_its_effect(tmp_path: Fil
     assert reply["ok"]
     assert reply["id"] == 3
     assert reply["persisted"] is True
-    assert reply["gains"]["new"]["k_y"] == 0.3
+    assert reply["gains"]["new"]["k_y"] == 0.25
     failed = world.handler.handle_line(line(cmd="law", law="classical"), world.now)
     assert isinstance(failed, Pending)
     reply = json.loads(world.handler.complete(failed, EffectFailed("disk full"), 0.0))
@@ -755,14 +766,24 @@ def test_accepted_changes_are_saved_and_restored(tmp_path: FilePath) -> None:
 def test_restore_keeps_configured_geometry_when_saved_one_violates_h5(tmp_path: FilePath) -> None:
     store = StateStore(tmp_path / "state.json")
     world = World(tmp_path, state_store=store)
-    assert world.ask(cmd="geometry", ts=-6.0, ty=0.0)["ok"]  # fine on a straight
-    assert world.ask(cmd="law", law="classical")["ok"]
+    # fine on a straight (sideways: Ts = -6 m would make backstepping unstable)
+    assert world.ask(cmd="geometry", ts=0.0, ty=-6.0)["ok"]
+    assert world.ask(cmd="gains", k_y=0.25)["ok"]
     fresh = World(tmp_path, state_store=StateStore(tmp_path / "state.json"), path=curved_path(4.0))
     outcome = fresh.restore()
     assert outcome.applied
     assert "H5 violated" in outcome.message
-    assert fresh.core.settings.law is LawName.CLASSICAL
+    assert fresh.core.settings.law is LawName.BACKSTEPPING
+    assert fresh.core.settings.gains.backstepping.k_y == 0.25
     assert fresh.core.settings.implement.name == "rear-weeder"
+    # classical does not need H5 (core.selection.h5_policy): its saved implement is restored
+    assert world.ask(cmd="law", law="classical")["ok"]
+    fresh = World(tmp_path, state_store=StateStore(tmp_path / "state.json"), path=curved_path(4.0))
+    outcome = fresh.restore()
+    assert outcome.applied
+    assert "H5" not in outcome.message
+    assert fresh.core.settings.law is LawName.CLASSICAL
+    assert fresh.core.settings.implement.ty == -6.0
 
 
 def test_restore_without_or_with_a_corrupt_state(tmp_path: FilePath) -> None:
@@ -977,3 +998,123 @@ def test_status_reports_can_rejections_by_reason_and_bus_state(tmp_path: FilePat
     assert reply["can"]["rejected"] == {"unknown_id": 1, "wrong_dlc": 1, "error_frame": 1}
     assert reply["can"]["error_frames"] == 1
     assert reply["can"]["bus_state"] == "bus-off"
+
+
+# --------------------------------------------------------------------------------------------
+# issue 10: stability with Ts kept (core.selection.check_law) and one H5 policy (h5_policy)
+
+
+def test_unstable_gains_are_refused_while_engaged_with_the_limit(tmp_path: FilePath) -> None:
+    """The issue's case: k_y 1.0 with the rear weeder (Ts -2.5 m) was accepted while engaged,
+    the reply promising a shorter settling distance."""
+    world = World(tmp_path).engaged()
+    before = world.core.settings
+    reply = world.ask(cmd="gains", k_y=1.0)
+    assert error_code(reply) == "unstable"
+    message = reply["error"]["message"]
+    assert message.startswith(
+        "gains: k_y 1 with Ts -2.5 m: unstable, backstepping needs k_y < 0.40 /m"
+    )
+    details = reply["error"]["details"]
+    assert details["key"] == "k_y"
+    assert details["limit"] == pytest.approx(0.291, abs=1e-3)  # at the 0.2 damping margin
+    assert world.core.settings is before
+    world.run(0.2)
+    assert world.core.mode is Mode.ENGAGED
+    # below the margin (stable, zeta 0.18) is refused too, just inside it is installed
+    assert error_code(world.ask(cmd="gains", k_y=0.3)) == "unstable"
+    assert world.ask(cmd="gains", k_y=0.29)["ok"]
+
+
+def test_a_geometry_or_law_that_makes_the_loop_unstable_is_refused(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    before = world.core.settings
+    reply = world.ask(cmd="geometry", ts=-5.0, ty=0.0)
+    assert error_code(reply) == "unstable"
+    assert (
+        "geometry: k_y 0.21 with Ts -5 m: unstable, backstepping needs k_y < 0.20"
+        in (reply["error"]["message"])
+    )
+    assert world.core.settings is before
+    # the classical family regulates O: Ts is not in its loop, so the same geometry is fine
+    assert world.ask(cmd="law", law="classical")["ok"]
+    assert world.ask(cmd="geometry", ts=-5.0, ty=0.0)["ok"]
+    classical = world.core.settings
+    reply = world.ask(cmd="law", law="backstepping")
+    assert error_code(reply) == "unstable"
+    assert reply["error"]["message"].startswith("law backstepping: k_y 0.21 with Ts -5 m")
+    assert world.core.settings is classical
+    # and the classical family's own limit: kd at kp
+    reply = world.ask(cmd="gains", kp=1.0, kd=0.1)
+    assert error_code(reply) == "unstable"
+    assert "classical needs kd > 0.4" in reply["error"]["message"]
+
+
+def test_presets_say_which_would_make_the_loop_unstable(tmp_path: FilePath) -> None:
+    world = World(tmp_path).ready()
+    assert world.ask(cmd="geometry", preset="front-hoe")["ok"]
+    assert world.ask(cmd="gains", k_y=1.0)["ok"]  # Ts +1.8 m only adds damping
+    stable = {p["name"]: p["stable"] for p in world.ask(cmd="presets")["presets"]}
+    assert stable == {
+        "front-hoe": True,
+        "inter-row-hoe": False,  # 1 + 1.0 (-1.6) < 0
+        "rear-axle": True,
+        "rear-weeder": False,
+        "side-mower": True,
+    }
+    reply = world.ask(cmd="geometry", preset="rear-weeder")
+    assert error_code(reply) == "unstable"
+
+
+def test_one_h5_policy_a_tight_path_blocks_only_the_laws_that_need_h5(tmp_path: FilePath) -> None:
+    """The issue's case: tightest radius 2.4 m below the rear weeder's reach 2.55 m. The daemon
+    refused to engage for every law; classical and line-shift do not use T and need no H5."""
+    # O 0.25 m left, so the implement (Ty -0.5 m) is within the tool-deviation limit while
+    # classical regulates O
+    world = World(tmp_path, path=curved_path(2.4), lateral=0.25)
+    world.run(1.0)
+    assert world.core.mode is Mode.STANDBY
+    reply = world.ask(cmd="engage")
+    assert error_code(reply) == "refused"
+    reasons = [r for r in reply["error"]["details"]["reasons"] if r.startswith("h5_violated")]
+    assert len(reasons) == 1, reply
+    found = re.search(
+        r"h5_violated: law backstepping needs H5; H5 violated for implement 'rear-weeder': "
+        r"sqrt\(Ts\^2 \+ Ty\^2\) = 2\.550 m >= smallest path radius 1/\|c\| = ([0-9.]+) m at "
+        r"s = ([0-9.]+) m: desired-deviation, backstepping, predictive, mpc cannot run on this "
+        r"path \(classical, line-shift can",
+        reasons[0],
+    )
+    assert found is not None, reasons[0]
+    assert float(found[1]) == pytest.approx(2.4, rel=0.01)
+    assert 60.0 <= float(found[2]) <= 60.0 + 2.4 * math.pi / 2  # on the arc
+    for law in ("classical", "line-shift"):
+        assert world.ask(cmd="law", law=law)["ok"]
+        world.run(0.5)
+        assert world.core.mode is Mode.READY, world.core.snapshot
+        assert world.ask(cmd="status")["path"]["h5"]["holds"] is False
+    assert world.ask(cmd="engage")["ok"]
+    world.run(0.2)
+    assert world.core.mode is Mode.ENGAGED
+    for law in ("backstepping", "desired-deviation", "predictive"):
+        reply = world.ask(cmd="law", law=law)
+        assert error_code(reply) == "h5_violated"
+        assert reply["error"]["message"].startswith(f"law {law} needs H5: H5 violated")
+        assert "at s = " in reply["error"]["message"]
+    assert world.core.settings.law is LawName.LINE_SHIFT
+    # a geometry change for a law without H5 is installed; its reply says H5 fails
+    reply = world.ask(cmd="geometry", ts=-2.5, ty=-0.45)
+    assert reply["ok"], reply
+    assert reply["h5"]["ok"] is True
+    assert reply["h5"]["holds"] is False
+    assert reply["h5"]["needed"] is False
+
+
+def test_a_tight_path_loads_for_a_law_without_h5(tmp_path: FilePath) -> None:
+    world = World(tmp_path, paths={"/p/tight": curved_path(2.4)})
+    assert world.ask(cmd="path", file="/p/tight")["error"]["code"] == "h5_violated"
+    assert world.ask(cmd="law", law="classical")["ok"]
+    reply = world.ask(cmd="path", file="/p/tight")
+    assert reply["ok"], reply
+    assert reply["path"]["h5"]["holds"] is False
+    assert reply["path"]["h5_ok"] is True
