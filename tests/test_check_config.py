@@ -239,7 +239,8 @@ def test_saved_state_is_reported_with_its_h5(tmp_path: Path) -> None:
     assert "law classical" in saved
     # saved gains the daemon would refuse for the saved law and implement: all ignored
     hoe = {"name": "inter-row-hoe", "description": "", "ts": -1.6, "ty": 0.0}  # H5 holds
-    unstable = {**document, "gains": {**document["gains"], "k_y": 1.0}, "implement": hoe}
+    gains = {"k_y": 1.0, "k_theta": 0.63, "kp": 0.1323, "kd": 0.63}
+    unstable = {**document, "gains": gains, "implement": hoe}
     state.write_text(json.dumps({**unstable, "implement": {**hoe, "ts": 0.5}}))
     assert line(check(file)[1], "state").startswith("OK")  # a front implement only adds damping
     state.write_text(json.dumps(unstable))

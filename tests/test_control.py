@@ -1073,7 +1073,7 @@ def test_one_h5_policy_a_tight_path_blocks_only_the_laws_that_need_h5(tmp_path: 
     # classical regulates O
     world = World(tmp_path, path=curved_path(2.4), lateral=0.25)
     world.run(1.0)
-    assert world.core.mode is Mode.STANDBY
+    assert world.core.mode.value == "standby"
     reply = world.ask(cmd="engage")
     assert error_code(reply) == "refused"
     reasons = [r for r in reply["error"]["details"]["reasons"] if r.startswith("h5_violated")]
