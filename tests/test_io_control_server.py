@@ -536,10 +536,10 @@ def test_the_reply_to_a_change_comes_after_its_state_write(tmp_path: Path, sock_
     async def main() -> None:
         async with server_for(world, path):
             reader, writer = await asyncio.open_unix_connection(str(path))
-            for k, k_y in enumerate((0.3, 0.31, 0.32, 0.33)):
+            for k, k_y in enumerate((0.25, 0.26, 0.27, 0.28)):
                 writer.write(json.dumps({"id": k, "cmd": "gains", "k_y": k_y}).encode() + b"\n")
             await writer.drain()
-            for k, k_y in enumerate((0.3, 0.31, 0.32, 0.33)):
+            for k, k_y in enumerate((0.25, 0.26, 0.27, 0.28)):
                 reply = await read_reply(reader)
                 assert reply["id"] == k
                 assert reply["persisted"] is True

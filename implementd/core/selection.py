@@ -94,11 +94,17 @@ def check_law(
     min_damping: float = DEFAULT_MIN_DAMPING,
     mpc_solve_p99: float = MPC_SOLVE_P99_S,
     key: str = "control",
+    realtime: bool = True,
 ) -> None:
     """Refuse ``law`` with these settings: :class:`~implementd.errors.UnstableSettingsError`
-    naming ``key.k_y``/``key.kd`` and the limit, or :class:`ConfigError` on ``key.law``."""
+    naming ``key.k_y``/``key.kd`` and the limit, or :class:`ConfigError` on ``key.law``.
+
+    ``realtime`` False (the offline simulator, in simulated time) leaves out mpc's tick budget,
+    a property of the daemon's machine rather than of the loop."""
     if law in _MODELLED:
         check_settings(law, gains, implement, min_damping=min_damping, key=key)
+    if law is LawName.MPC and not realtime:
+        return
     reason = law_refusal(law, implement, rate, predictive=predictive, mpc_solve_p99=mpc_solve_p99)
     if reason is not None:
         raise ConfigError(f"{key}.law", reason)

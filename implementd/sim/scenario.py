@@ -442,6 +442,7 @@ def check_run(scenario: Scenario, run: Run, turn: Tightest | None = None) -> Non
             run.implement,
             scenario.control_rate,
             min_damping=scenario.min_damping,
+            realtime=False,  # simulated time: mpc's solve budget is the daemon machine's
         )
     except ConfigError as err:
         raise ScenarioError(err.key, f"{err.reason} ({label})") from err
