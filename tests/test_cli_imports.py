@@ -157,7 +157,7 @@ def test_ctl_status_without_a_daemon(workdir: Path) -> None:
         (["status"], 0, "mode       standby"),
         (["--json", "status"], 0, '"mode": "standby"'),
         (["law", "classical"], 0, "law: backstepping -> classical"),
-        (["gains", "--k-y", "0.3"], 0, "k_y 0.3"),
+        (["gains", "--k-y", "0.25"], 0, "k_y 0.25"),  # 0.3: below the damping margin at Ts -2.5
         (["geometry", "--ts", "-2.0", "--ty", "-0.4"], 0, "Ts -2.00 m, Ty -0.40 m"),
         (["geometry", "list"], 0, "active: custom"),
         (["engage"], 1, "implementd ctl: refused"),

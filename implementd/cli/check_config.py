@@ -35,12 +35,12 @@ from typing import TYPE_CHECKING, TextIO
 
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import Gains, LawName
-from implementd.core.selection import Tightest, check_law, h5_policy, tightest
 from implementd.errors import ConfigError, ImplementdError, UnstableSettingsError
 from implementd.formats.presets import load_presets
 
 if TYPE_CHECKING:
     from implementd.core.path import Path
+    from implementd.core.selection import Tightest
     from implementd.formats.config import DaemonConfig
 
 __all__ = ["Check", "Status", "add_arguments", "check_config", "format_report", "run"]
@@ -85,6 +85,7 @@ def _radius(curvature: float) -> str:
 
 def check_config(config: DaemonConfig) -> list[Check]:
     """Every check on a loaded configuration, in the order the daemon would meet them."""
+    from implementd.core.selection import h5_policy, tightest
     from implementd.io.dbc_file import load_protocol
 
     checks = [
@@ -140,6 +141,8 @@ def _loop_refusal(
     config: DaemonConfig, law: LawName, implement: ImplementGeometry, gains: Gains | None = None
 ) -> ConfigError | None:
     """Why the daemon would refuse ``law`` with ``implement`` and ``gains`` (the configured)."""
+    from implementd.core.selection import check_law
+
     control = config.control
     try:
         check_law(
@@ -207,6 +210,8 @@ def _check_state(config: DaemonConfig, checks: list[Check], turn: Tightest | Non
             Check("state", Status.WARN, f"{file}: ignored at start (configuration used): {err}")
         )
         return
+    from implementd.core.selection import h5_policy
+
     restored = f"restored at start: law {state.law.value}, implement {_geometry(state.implement)}"
     implement, kept = state.implement, ""
     if turn is not None and not (h5 := h5_policy(state.law, state.implement, turn)).ok:
