@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+import re
 import shutil
 import subprocess
 import sys
@@ -160,6 +162,74 @@ def test_sim_unknown_law_is_an_argparse_error(
         main(["sim", str(scenario_file), "--law", "pid"])
     assert excinfo.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+TIGHT_ARC = (
+    '\n[[path.segments]]\nname = "C1"\nkind = "arc"\nradius = 2.4\nangle_deg = 90.0\n'
+    '\n[[path.segments]]\nname = "L2"\nkind = "straight"\nlength = 8.0\n'
+)
+
+
+def test_sim_refuses_an_unstable_setting_before_running(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The issue's case: k_y 1.0 with Ts -2.5 m ran and printed ok at a median |y_T| of 2.29 m."""
+    file = tmp_path / "unstable.toml"
+    file.write_text(SCENARIO.replace("speed = 2.0", "speed = 2.0\nk_y = 1.0"), encoding="utf-8")
+    code, stdout, stderr = run_main(["sim", str(file)], capsys)
+    assert code == 2
+    assert stdout == ""
+    assert stderr.count("\n") == 1
+    assert stderr.startswith(
+        "implementd: error: control.k_y: k_y 1 with Ts -2.5 m: unstable, backstepping needs "
+        "k_y < 0.40 /m"
+    )
+    assert "(run backstepping with Ts -2.50 m, Ty -0.50 m)" in stderr
+
+
+def test_sim_checks_overridden_runs_as_the_daemon_would(
+    scenario_file: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, stdout, stderr = run_main(
+        ["sim", str(scenario_file), "--law", "backstepping", "--ts", "-5"], capsys
+    )
+    assert code == 2
+    assert stdout == ""
+    assert "k_y 0.21 with Ts -5 m: unstable, backstepping needs k_y < 0.20 /m" in stderr
+    # the classical family's loop does not contain Ts: the same implement runs
+    code, stdout, _ = run_main(
+        ["sim", str(scenario_file), "--law", "classical", "--ts", "-5"], capsys
+    )
+    assert code == 0
+    assert any(line.startswith("classical ") for line in stdout.splitlines())
+
+
+def test_sim_uses_the_daemons_h5_policy(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The issue's tight path (radius 2.4 m < the rear weeder's reach 2.55 m): the daemon and the
+    simulator disagreed and neither said which radius, where."""
+    file = tmp_path / "tight.toml"
+    file.write_text(SCENARIO.split("[[runs]]")[0] + TIGHT_ARC, encoding="utf-8")
+    code, stdout, stderr = run_main(["sim", str(file), "--law", "desired-deviation"], capsys)
+    assert code == 2
+    assert stdout == ""
+    assert stderr.count("\n") == 1
+    found = re.search(
+        r"path: law desired-deviation needs H5: H5 violated for implement 'rear-weeder': "
+        r"sqrt\(Ts\^2 \+ Ty\^2\) = 2\.550 m >= smallest path radius 1/\|c\| = ([0-9.]+) m at "
+        r"s = ([0-9.]+) m: desired-deviation, backstepping, predictive, mpc cannot run",
+        stderr,
+    )
+    assert found is not None, stderr
+    assert float(found[1]) == pytest.approx(2.4, rel=0.02)
+    assert 20.0 <= float(found[2]) <= 20.0 + 2.4 * math.pi / 2
+    # the scenario file itself is refused the same way (its default run is backstepping)
+    code, _, stderr = run_main(["sim", str(file)], capsys)
+    assert code == 2
+    assert "law backstepping needs H5" in stderr
+    for law in ("classical", "line-shift"):  # they regulate O: H5 is not theirs
+        code, stdout, stderr = run_main(["sim", str(file), "--law", law], capsys)
+        assert code == 0, stderr
+        assert any(line.startswith(f"{law} ") for line in stdout.splitlines())
 
 
 # ---- bad input: one line, exit 2, no traceback --------------------------------------------------

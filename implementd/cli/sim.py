@@ -130,10 +130,11 @@ def _run_optimal(args: argparse.Namespace, scenario: Scenario) -> int:
 
 def _run_offline(args: argparse.Namespace) -> int:
     from implementd.core.geometry import ImplementGeometry
+    from implementd.core.selection import tightest
     from implementd.sim.offline import error_stats, simulate, tool_errors, write_result
     from implementd.sim.scenario import Run, check_run, load_scenario
 
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, check_runs=False)  # checked below, as run
     if args.seed is not None:
         scenario = replace(scenario, sensors=replace(scenario.sensors, seed=args.seed))
     if args.law == "optimal":
@@ -158,8 +159,9 @@ def _run_offline(args: argparse.Namespace) -> int:
         runs = list(dict.fromkeys(runs))
     if args.slip_compensation:
         runs = [replace(run, slip_compensation=True) for run in runs]
+    turn = tightest(scenario.path)
     for run in runs:  # as the daemon would: an unstable loop or a needed H5 failing is refused
-        check_run(scenario, run)
+        check_run(scenario, run, turn)
     print(f"scenario {scenario.name}: {scenario.description}")
     print(
         f"{'law':<18} {'Ts':>6} {'Ty':>6} {'median':>8} {'p95':>8} {'max':>8}  "

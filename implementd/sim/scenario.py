@@ -287,8 +287,9 @@ def build_segments(
     return np.asarray(points, dtype=float), tuple(segments)
 
 
-def load_scenario(file: str | FilePath) -> Scenario:
-    """Read and validate a scenario TOML file."""
+def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
+    """Read and validate a scenario TOML file; ``check_runs`` False leaves :func:`check_run` to
+    the caller (``implementd sim`` checks the runs its options make instead)."""
     root = load_toml(file, error=ScenarioError)
     origin = FilePath(file)
     name = root.string("name", origin.stem)
@@ -424,9 +425,10 @@ def load_scenario(file: str | FilePath) -> Scenario:
         sliding=sliding,
         min_damping=min_damping,
     )
-    turn = tightest(path)
-    for run in scenario.runs:
-        check_run(scenario, run, turn)
+    if check_runs:
+        turn = tightest(path)
+        for run in scenario.runs:
+            check_run(scenario, run, turn)
     return scenario
 
 
