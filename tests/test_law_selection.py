@@ -1,20 +1,28 @@
-"""The daemon's refusals of predictive / mpc / optimal: configuration and control socket."""
+"""The daemon's refusals of predictive / mpc / optimal, of settings whose closed loop with Ts
+kept is unstable or under-damped, and the H5 policy: configuration, scenarios, control socket."""
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path as FilePath
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from implementd.core.connection import Connection
 from implementd.core.geometry import ImplementGeometry
-from implementd.core.laws import LawName
+from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
 from implementd.core.mpc import MPC_SOLVE_P99_S
-from implementd.core.selection import law_refusal
-from implementd.errors import ConfigError
-from implementd.formats.config import DaemonConfig
+from implementd.core.selection import H5_LAWS, Tightest, check_law, h5_policy, law_refusal
+from implementd.core.stability import analyse, settling_distance
+from implementd.errors import ConfigError, UnstableSettingsError
+from implementd.formats.config import DaemonConfig, parse_config
+from implementd.formats.tomlread import Table
 from implementd.io.dbc_file import load_protocol
 from implementd.protocol.can import DbcVehicle
 from implementd.protocol.control import ControlHandler
@@ -73,3 +81,121 @@ def test_control_socket_refuses_optimal_and_mpc(daemon_config: DaemonConfig) -> 
     reply = immediate_reply(handler, b'{"cmd":"law","law":"predictive"}')
     assert reply["ok"], reply
     assert core.settings.law is LawName.PREDICTIVE
+
+
+# -- issue 10: every entry point decides by the same Ts-aware verdict (core.selection) ----------
+
+MODELLED = (LawName.CLASSICAL, LawName.DESIRED_DEVIATION, LawName.LINE_SHIFT, LawName.BACKSTEPPING)
+SETTINGS = {
+    "law": st.sampled_from(MODELLED),
+    "ts": st.floats(-8.0, 8.0),
+    "k_y": st.floats(0.01, 2.0),
+    "k_theta": st.floats(0.05, 5.0),
+    "kp": st.floats(0.01, 5.0),
+    "kd": st.floats(0.01, 5.0),
+    "min_damping": st.sampled_from([0.0, 0.2, 0.5]),
+}
+
+
+def _gains(k_y: float, k_theta: float, kp: float, kd: float) -> Gains:
+    return Gains(ClassicalGains(kp=kp, kd=kd), BacksteppingGains(k_y=k_y, k_theta=k_theta))
+
+
+def _config_accepts(tables: dict[str, dict[str, Any]]) -> bool:
+    root = Table(tables, "")
+    try:
+        parse_config(root, FilePath("/nonexistent"))
+    except UnstableSettingsError:
+        return False
+    root.finish()
+    return True
+
+
+@settings(max_examples=300, deadline=None)
+@given(**SETTINGS)
+def test_config_and_scenario_accept_exactly_what_the_characteristic_accepts(
+    law: LawName, ts: float, k_y: float, k_theta: float, kp: float, kd: float, min_damping: float
+) -> None:
+    gains = _gains(k_y, k_theta, kp, kd)
+    implement = ImplementGeometry(ts, 0.0)
+    verdict = analyse(law, gains, implement).acceptable(min_damping)
+    control: dict[str, Any] = {"law": law.value, "k_y": k_y, "k_theta": k_theta, "kp": kp}
+    control.update(kd=kd, min_damping=min_damping)
+    tables = {"control": control, "implement": {"ts": ts, "ty": 0.0}}
+    assert _config_accepts(tables) is verdict
+    if verdict:
+        check_law(law, gains, implement, 50.0, min_damping=min_damping)
+    else:
+        with pytest.raises(UnstableSettingsError) as caught:
+            check_law(law, gains, implement, 50.0, min_damping=min_damping)
+        refusal = caught.value
+        assert refusal.key in ("control.k_y", "control.kd")
+        if law is LawName.BACKSTEPPING:
+            assert f"with Ts {ts:g} m" in refusal.reason
+        if refusal.limit is not None:  # the limit it names is itself accepted (same verdict)
+            at_limit = (
+                _gains(refusal.limit, k_theta, kp, kd)
+                if law is LawName.BACKSTEPPING
+                else _gains(k_y, k_theta, kp, refusal.limit)
+            )
+            check_law(law, at_limit, implement, 50.0, min_damping=min_damping)
+    # the backstepping boundary in closed form at the kinematic limit: k_y < -1/Ts
+    if law is LawName.BACKSTEPPING and ts < 0.0 and abs(k_y * ts + 1.0) > 1e-6:
+        assert analyse(law, gains, implement).stable is (k_y * -ts < 1.0)
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(**SETTINGS)
+def test_the_control_socket_installs_exactly_what_the_characteristic_accepts(
+    daemon_config: DaemonConfig,
+    law: LawName,
+    ts: float,
+    k_y: float,
+    k_theta: float,
+    kp: float,
+    kd: float,
+    min_damping: float,
+) -> None:
+    config = replace(daemon_config, control=replace(daemon_config.control, min_damping=min_damping))
+    core = Connection(config, DbcVehicle(load_protocol(config.can.dbc)), None)
+    handler = ControlHandler(core, {}, state_file=None)
+    implement = ImplementGeometry(ts, 0.0)
+    core.apply_settings(replace(core.settings, law=law, implement=implement))
+    before = core.settings
+    request = {"cmd": "gains", "k_y": k_y, "k_theta": k_theta, "kp": kp, "kd": kd}
+    reply = immediate_reply(handler, json.dumps(request).encode())
+    gains = _gains(k_y, k_theta, kp, kd)
+    verdict = analyse(law, gains, implement).acceptable(min_damping)
+    assert reply["ok"] is verdict, reply
+    if verdict:
+        assert core.settings.gains == gains
+        expected = settling_distance(law, gains, implement)  # the Ts-aware prediction
+        assert reply["settling_distance"]["new"] == pytest.approx(expected, abs=1e-9)
+    else:
+        assert reply["error"]["code"] == "unstable"
+        assert core.settings is before
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    law=st.sampled_from(list(LawName)),
+    ts=st.floats(-10.0, 10.0),
+    ty=st.floats(-5.0, 5.0),
+    radius=st.floats(0.5, 50.0),
+    s=st.floats(0.0, 1000.0),
+)
+def test_h5_policy_refuses_only_the_laws_that_use_t(
+    law: LawName, ts: float, ty: float, radius: float, s: float
+) -> None:
+    implement = ImplementGeometry(ts, ty, "x")
+    policy = h5_policy(law, implement, Tightest(1.0 / radius, s))
+    reach = math.hypot(ts, ty)
+    assert policy.holds is (reach < radius)
+    assert policy.needed is (law in H5_LAWS)
+    assert policy.ok is (reach < radius or law in (LawName.CLASSICAL, LawName.LINE_SHIFT))
+    assert f"{reach:.3f} m" in policy.message
+    assert f"at s = {s:.2f} m" in policy.message
+    if not policy.holds:
+        assert "desired-deviation, backstepping, predictive, mpc cannot run" in policy.message
