@@ -69,7 +69,9 @@ and ``cannot_command`` says why (checked in this order):
   per metre travelled forward; gamma divides by v). Applies to every law.
 - H5_VIOLATED (desired-deviation, backstepping only -- the laws that use T): reach =
   sqrt(Ts^2 + Ty^2) >= 1/|c| (eq. cond_TsTy). Classical and line-shift ignore Ts and do not
-  need H5.
+  need H5. The same rule over a whole path (its tightest turn), which every entry point uses
+  to select, engage or simulate a law, is :func:`implementd.core.selection.h5_policy`
+  (docs/h5.md; predictive and mpc need H5 too).
 - ALPHA_SINGULAR: alpha < min_alpha. alpha = 0 is O at the centre of the osculating circle
   (eq. DotTheata); alpha < 0 puts O beyond that centre, where the Frenet projection is no
   longer the nearest point and the curvature feed-forward c cos(th) / alpha flips sign, so it

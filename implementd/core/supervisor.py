@@ -89,7 +89,8 @@ Fault conditions (:class:`Fault`; thresholds in :class:`SupervisorThresholds`)
     - no_path. Only when a path is loaded: path_before_start, path_after_end, off_path
       (|y| > capture_distance = 1.0 m, or no projection: status/y None or not finite),
       tool_deviation (|y_T| > max_tool_lateral = 0.5 m, or y_T unknown), h5_violated
-      (H5, sqrt(Ts^2 + Ty^2) < 1/|c|, eq. cond_TsTy, fails for the loaded path: ``h5_ok``).
+      (H5, sqrt(Ts^2 + Ty^2) < 1/|c|, eq. cond_TsTy, fails for the loaded path and the law in
+      force needs it: ``h5_ok``, :func:`implementd.core.selection.h5_policy`).
     - law_cannot_command: the law reports a reason (kept in ``law_reason``), except the
       low-speed refusal, which the daemon signals with ``law_speed_too_low`` (see above).
 
