@@ -37,7 +37,6 @@ from typing import TextIO
 
 import structlog
 
-from implementd.core.geometry import check_h5
 from implementd.core.recorder import (
     CSV_HEADER,
     PathRecorder,
@@ -45,6 +44,7 @@ from implementd.core.recorder import (
     RecordPoint,
     format_point,
 )
+from implementd.core.selection import h5_policy, tightest
 from implementd.errors import ImplementdError
 from implementd.formats.config import DaemonConfig
 from implementd.io.files import load_path
@@ -299,7 +299,7 @@ def _summarise(
             radius = "inf" if curvature <= 0.0 else f"{1.0 / curvature:.2f}"
             message = (
                 f"{file}: a path of {path.length:.1f} m, smallest radius {radius} m; "
-                f"{check_h5(config.implement, curvature).message}"
+                f"{h5_policy(config.control.law, config.implement, tightest(path)).message}"
             )
     print(message, file=out)
     return RecordSummary(
