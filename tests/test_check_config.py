@@ -111,16 +111,21 @@ def test_good_configuration_passes(tmp_path: Path) -> None:
     assert report.splitlines()[-1].endswith("0 failed, 0 warnings")
 
 
-def test_a_typo_key_exits_2_with_one_line_naming_it(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    file = write_config(tmp_path, extra="[control_typo]\nlaw = 'classical'\n")
+def load_error(file: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    """check-config on a configuration that does not load: exit 2, no report, one line."""
     status, report = check(file)
     assert status == 2
     assert report == ""
     err = capsys.readouterr().err
     assert err.count("\n") == 1
-    assert "control_typo" in err
+    return err
+
+
+def test_a_typo_key_exits_2_with_one_line_naming_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    file = write_config(tmp_path, extra="[control_typo]\nlaw = 'classical'\n")
+    assert "control_typo" in load_error(file, capsys)
     file.write_text(file.read_text().replace("[control]\n", "[control]\nlaww = 'x'\n"))
     file.write_text(file.read_text().replace("[control_typo]\nlaw = 'classical'\n", ""))
     assert check(file)[0] == 2
@@ -314,11 +319,7 @@ def test_unstable_gains_fail_the_load_with_one_line_naming_the_key_and_the_limit
     from implementd.cli import main
 
     file = write_config(tmp_path, control="k_y = 1.0")
-    status, report = check(file)
-    assert status == 2
-    assert report == ""
-    error = capsys.readouterr().err
-    assert error.count("\n") == 1
+    error = load_error(file, capsys)
     assert error.startswith(
         "implementd: error: control.k_y: k_y 1 with Ts -2.5 m: unstable, backstepping needs "
         "k_y < 0.40 /m"

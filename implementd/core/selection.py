@@ -88,26 +88,25 @@ def check_law(
     law: LawName,
     gains: Gains,
     implement: ImplementGeometry,
-    rate: float,
+    rate: float,  # Hz: the control tick (predictive's sampled loop, mpc's budget)
     *,
     predictive: PredictiveGains | None = None,
     min_damping: float = DEFAULT_MIN_DAMPING,
-    mpc_solve_p99: float = MPC_SOLVE_P99_S,
-    key: str = "control",
-    realtime: bool = True,
+    realtime: bool = True,  # False offline: no tick budget in simulated time
 ) -> None:
     """Refuse ``law`` with these settings: :class:`~implementd.errors.UnstableSettingsError`
-    naming ``key.k_y``/``key.kd`` and the limit, or :class:`ConfigError` on ``key.law``.
+    naming ``control.k_y``/``control.kd`` and the limit, or :class:`ConfigError` on
+    ``control.law``.
 
     ``realtime`` False (the offline simulator, in simulated time) leaves out mpc's tick budget,
     a property of the daemon's machine rather than of the loop."""
     if law in _MODELLED:
-        check_settings(law, gains, implement, min_damping=min_damping, key=key)
+        check_settings(law, gains, implement, min_damping=min_damping)
     if law is LawName.MPC and not realtime:
         return
-    reason = law_refusal(law, implement, rate, predictive=predictive, mpc_solve_p99=mpc_solve_p99)
+    reason = law_refusal(law, implement, rate, predictive=predictive)
     if reason is not None:
-        raise ConfigError(f"{key}.law", reason)
+        raise ConfigError("control.law", reason)
 
 
 @dataclass(frozen=True, slots=True)
