@@ -316,7 +316,8 @@ def test_unstable_gains_fail_the_load_with_one_line_naming_the_key_and_the_limit
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The issue's case: k_y 1.0 with the rear weeder (Ts -2.5 m) was silently accepted."""
-    from implementd.cli import main
+    import subprocess
+    import sys
 
     file = write_config(tmp_path, control="k_y = 1.0")
     error = load_error(file, capsys)
@@ -324,9 +325,17 @@ def test_unstable_gains_fail_the_load_with_one_line_naming_the_key_and_the_limit
         "implementd: error: control.k_y: k_y 1 with Ts -2.5 m: unstable, backstepping needs "
         "k_y < 0.40 /m"
     )
-    # the daemon refuses to start the same way, before opening anything
-    assert main(["run", "--config", str(file)]) == 2
-    assert capsys.readouterr().err == error
+    # the daemon refuses to start the same way, before opening anything (its own process: the
+    # daemon's entry point configures logging for the process)
+    done = subprocess.run(
+        [sys.executable, "-m", "implementd.cli", "run", "--config", str(file)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 2
+    assert done.stderr == error
 
 
 def test_the_damping_margin_is_configurable_and_named_in_the_refusal(tmp_path: Path) -> None:
