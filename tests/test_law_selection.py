@@ -190,8 +190,10 @@ def test_h5_policy_refuses_only_the_laws_that_use_t(
     law: LawName, ts: float, ty: float, radius: float, s: float
 ) -> None:
     implement = ImplementGeometry(ts, ty, "x")
-    policy = h5_policy(law, implement, Tightest(1.0 / radius, s))
+    curvature = 1.0 / radius
+    policy = h5_policy(law, implement, Tightest(curvature, s))
     reach = math.hypot(ts, ty)
+    radius = 1.0 / curvature  # what the path's largest |c| gives, rounding included
     assert policy.holds is (reach < radius)
     assert policy.needed is (law in H5_LAWS)
     assert policy.ok is (reach < radius or law in (LawName.CLASSICAL, LawName.LINE_SHIFT))
