@@ -32,14 +32,15 @@ def default_scenario_dir() -> Path:
 
 def pick_run(scenario_file: str, law_name: str | None) -> tuple[Scenario, Run]:
     """The scenario and its first run, or its run of ``law_name`` (that law on the first one's
-    implement when the scenario has none)."""
-    from implementd.sim.scenario import Run, load_scenario
+    implement when the scenario has none); refused as the daemon would refuse it."""
+    from implementd.sim.scenario import Run, check_run, load_scenario
 
-    scenario = load_scenario(scenario_file)
+    scenario = load_scenario(scenario_file, check_runs=False)  # only the picked run matters
     run = scenario.runs[0]
     if law_name is not None:
         law = LawName(law_name)
         run = next((r for r in scenario.runs if r.law is law), Run(law, run.implement))
+    check_run(scenario, run)
     return scenario, run
 
 
