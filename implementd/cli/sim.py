@@ -32,14 +32,15 @@ def default_scenario_dir() -> Path:
 
 def pick_run(scenario_file: str, law_name: str | None) -> tuple[Scenario, Run]:
     """The scenario and its first run, or its run of ``law_name`` (that law on the first one's
-    implement when the scenario has none)."""
-    from implementd.sim.scenario import Run, load_scenario
+    implement when the scenario has none); refused as the daemon would refuse it."""
+    from implementd.sim.scenario import Run, check_run, load_scenario
 
-    scenario = load_scenario(scenario_file)
+    scenario = load_scenario(scenario_file, check_runs=False)  # only the picked run matters
     run = scenario.runs[0]
     if law_name is not None:
         law = LawName(law_name)
         run = next((r for r in scenario.runs if r.law is law), Run(law, run.implement))
+    check_run(scenario, run)
     return scenario, run
 
 
@@ -130,10 +131,11 @@ def _run_optimal(args: argparse.Namespace, scenario: Scenario) -> int:
 
 def _run_offline(args: argparse.Namespace) -> int:
     from implementd.core.geometry import ImplementGeometry
+    from implementd.core.selection import tightest
     from implementd.sim.offline import error_stats, simulate, tool_errors, write_result
-    from implementd.sim.scenario import Run, load_scenario
+    from implementd.sim.scenario import Run, check_run, load_scenario
 
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, check_runs=False)  # checked below, as run
     if args.seed is not None:
         scenario = replace(scenario, sensors=replace(scenario.sensors, seed=args.seed))
     if args.law == "optimal":
@@ -158,6 +160,9 @@ def _run_offline(args: argparse.Namespace) -> int:
         runs = list(dict.fromkeys(runs))
     if args.slip_compensation:
         runs = [replace(run, slip_compensation=True) for run in runs]
+    turn = tightest(scenario.path)
+    for run in runs:  # as the daemon would: an unstable loop or a needed H5 failing is refused
+        check_run(scenario, run, turn)
     print(f"scenario {scenario.name}: {scenario.description}")
     print(
         f"{'law':<18} {'Ts':>6} {'Ty':>6} {'median':>8} {'p95':>8} {'max':>8}  "
