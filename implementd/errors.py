@@ -20,6 +20,8 @@ third-party library) re-raise with ``raise ... from err`` so the cause stays att
     +-- UsageError (ValueError)         command-line arguments that make no request
     +-- CtlError (OSError)              the daemon cannot be reached, or its reply not understood
     +-- InstanceLockedError (OSError)   another daemon holds the single-instance lock
+    +-- OutputError (OSError)           an output file or directory that cannot be written, or
+                                        that exists and would be overwritten without --force
 
 The command line prints any of them as one line (``implementd: error: ...``) and exits 2.
 """
@@ -35,6 +37,7 @@ __all__ = [
     "ImplementdError",
     "InstanceLockedError",
     "NmeaFormatError",
+    "OutputError",
     "PathError",
     "ScenarioError",
     "TelemetryError",
@@ -116,3 +119,8 @@ class CtlError(ImplementdError, OSError):
 class InstanceLockedError(ImplementdError, OSError):
     """Another ``implementd run`` holds the single-instance lock (exit 2, before any device
     is opened)."""
+
+
+class OutputError(ImplementdError, OSError):
+    """An output location cannot be written (checked before a long run starts), or a file
+    there exists and would be overwritten without ``--force`` (exit 2)."""

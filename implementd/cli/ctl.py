@@ -5,7 +5,9 @@ protocol is documented in :mod:`implementd.protocol.control`. Human-readable out
 ``--json`` prints the daemon's reply line as is (one line per refresh with ``--watch``).
 
 Exit codes: 0 the request was carried out; 1 the daemon rejected it (the reply's error code and
-message go to stderr); 2 the daemon cannot be reached, the reply is not understood, or bad usage.
+message go to stderr; with ``--json`` the reply on stdout is all that is printed); 2 the daemon
+cannot be reached, the reply is not understood, or bad usage (a NaN or infinite number
+included), one line on stderr.
 """
 
 from __future__ import annotations
@@ -142,9 +144,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _common(gsub.add_parser("list", help="list the daemon's presets"), suppress=True)
 
 
+_NUMBER_OPTIONS: tuple[tuple[str, str], ...] = (
+    ("k_y", "--k-y"),
+    ("k_theta", "--k-theta"),
+    ("kp", "--kp"),
+    ("kd", "--kd"),
+    ("ts", "--ts"),
+    ("ty", "--ty"),
+)
+
+
+def _check_finite(args: argparse.Namespace) -> None:
+    """A NaN or an infinity is a usage error here, before anything is sent (the daemon refuses
+    it too: its JSON reader rejects NaN/Infinity and every number is range-checked)."""
+    for key, option in _NUMBER_OPTIONS:
+        value = getattr(args, key, None)
+        if value is not None and not math.isfinite(value):
+            raise UsageError(f"{args.ctl_command}: {option} must be a finite number, got {value}")
+
+
 def build_request(args: argparse.Namespace) -> dict[str, object]:
     """The request object for the parsed arguments (without id); raises UsageError."""
     command: str = args.ctl_command
+    _check_finite(args)
     if command in ("status", "engage", "disengage"):
         return {"cmd": command}
     if command == "law":
@@ -163,6 +185,8 @@ def build_request(args: argparse.Namespace) -> dict[str, object]:
             raise UsageError("gains: give at least one of --k-y, --k-theta, --kp, --kd")
         return request
     if command == "path":
+        if not args.file.strip():
+            raise UsageError("path: the file name is empty")
         return {"cmd": "path", "file": str(Path(args.file).expanduser().resolve())}
     if command == "geometry":
         return _geometry_request(args)
@@ -442,11 +466,19 @@ def format_reply(command: str, reply: Mapping[str, Any]) -> str:
 
 
 def format_error(reply: Mapping[str, Any]) -> str:
+    """A rejection as text: the message, then each reason once, on its own line.
+
+    The daemon's message also carries the reasons (``...: r1; r2``) for clients that read only
+    the message; they are listed once, below it, not repeated in the first line.
+    """
     error = _dict(reply.get("error"))
-    lines = [f"implementd ctl: {error.get('code', 'error')}: {error.get('message', '')}"]
-    details = _dict(error.get("details"))
-    for reason in details.get("reasons") or []:
-        lines.append(f"  - {reason}")
+    message = str(error.get("message", ""))
+    reasons = [str(reason) for reason in _dict(error.get("details")).get("reasons") or []]
+    joined = "; ".join(reasons)
+    if reasons and message.endswith(": " + joined):
+        message = message[: -len(joined) - 2]
+    lines = [f"implementd ctl: {error.get('code', 'error')}: {message}"]
+    lines += [f"  - {reason}" for reason in reasons]
     return "\n".join(lines)
 
 
@@ -481,8 +513,9 @@ def run(args: argparse.Namespace, *, out: TextIO | None = None, err: TextIO | No
     except CtlError as error:
         print(f"implementd ctl: {error}", file=stderr)
         return EXIT_UNAVAILABLE
-    if args.json:
+    if args.json:  # the reply, rejections included, on stdout and nowhere else
         print(json.dumps(reply, allow_nan=False), file=stdout)
+        return EXIT_OK if reply["ok"] else EXIT_REJECTED
     if not reply["ok"]:
         print(format_error(reply), file=stderr)
         return EXIT_REJECTED

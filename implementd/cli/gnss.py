@@ -19,8 +19,9 @@ each with ``file``, ``line`` (1-based physical line on which the sentence ended)
 the line that completed the sentence (a monotonic counter, not seconds); it is printed as
 ``offset``. After each file comes ``{"type": "summary", ...}`` with the receiver's counters:
 accepted per sentence type, rejected per reason (all reasons, zeros included), ignored per
-sentence type, ``bytes_discarded``, plus ``comments`` and ``bytes``; with UBX decoding also
-``ubx`` (``frames``, and accepted/rejected/ignored per message, ``bytes_discarded``) and
+sentence type, ``bytes_discarded``, plus ``comments``, ``bytes`` and ``utf16_lines`` (lines
+that looked like UTF-16 text; a hint for such a file also goes to stderr); with UBX decoding
+also ``ubx`` (``frames``, and accepted/rejected/ignored per message, ``bytes_discarded``) and
 ``superseded`` (NMEA events dropped because UBX delivered that kind, see
 :mod:`implementd.protocol.gnss`).
 
@@ -30,7 +31,8 @@ binary (a UBX frame can start with that byte) is data and goes to the receiver. 
 quote a sentence (``#  $GPGSV,3,3,...*72``), which is why they are not merely fed through.
 
 Exit status: 0 when every file was read, 2 when one was missing or unreadable (named on
-stderr; the other files are still decoded).
+stderr; the other files are still decoded). When stdout's reader goes away (``| head``) the
+command ends quietly (the entry point's BrokenPipe handling), not with "cannot read".
 """
 
 from __future__ import annotations
@@ -153,7 +155,8 @@ def _write(out: TextIO, record: dict[str, Any]) -> None:
 
 def _decode_file(
     name: str, path: str | os.PathLike[str], out: TextIO, max_line: int, protocol: GnssProtocol
-) -> None:
+) -> int:
+    """Decode one file to ``out``; returns its count of lines that looked like UTF-16."""
     receiver = make_receiver(protocol, max_line_length=max_line)
     offset = 0
     line_no = 1
@@ -193,6 +196,7 @@ def _decode_file(
         "rejected": {r.value: stats.get(f"rejected.{r.value}", 0) for r in RejectReason},
         "ignored": {k[8:]: v for k, v in stats.items() if k.startswith("ignored.")},
         "bytes_discarded": stats["bytes_discarded"],
+        "utf16_lines": stats.get("utf16_lines", 0),
     }
     if isinstance(receiver, GnssReceiver):
         ubx = {k[4:]: v for k, v in stats.items() if k.startswith("ubx.")}
@@ -205,6 +209,7 @@ def _decode_file(
         }
         summary["superseded"] = {k[11:]: v for k, v in stats.items() if k.startswith("superseded.")}
     _write(out, summary)
+    return int(summary["utf16_lines"])
 
 
 def run(
@@ -227,9 +232,18 @@ def run(
     for path in files:
         name = os.fspath(path)
         try:
-            _decode_file(name, path, out, max_line_length, chosen)
+            utf16 = _decode_file(name, path, out, max_line_length, chosen)
+        except BrokenPipeError:
+            raise  # stdout's reader went away (| head): the entry point ends quietly
         except OSError as exc:
             reason = exc.strerror or type(exc).__name__
             err.write(f"implementd gnss decode: cannot read {name!r}: {reason}\n")
             status = EXIT_UNREADABLE
+            continue
+        if utf16:
+            err.write(
+                f"implementd gnss decode: {name}: {utf16} line(s) rejected MALFORMED look like "
+                "UTF-16 text (a NUL after '$'); NMEA is ASCII: convert it, e.g. "
+                "iconv -f UTF-16 -t ASCII\n"
+            )
     return status

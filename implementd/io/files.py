@@ -10,6 +10,12 @@ most ``max_bytes + 1`` bytes (a file that grew past the bound is refused, never 
 The reads block on the disk: the daemon calls these from an executor thread, never on its event
 loop (``implementd.io.effects``). :func:`load_path` is the convenient entry point for the CLI, the
 simulator and the daemon: read, then parse with :mod:`implementd.formats.paths`.
+
+Output locations (telemetry, figures, a recording) are checked the same way before a long run
+starts, by doing what the writer will do: :func:`prepare_output_dir` creates the directory and
+writes a temporary file in it; :func:`prepare_output_file` also refuses a directory in the
+file's place and, without ``force``, a file that exists. Both raise
+:class:`~implementd.errors.OutputError` naming the location and the problem.
 """
 
 from __future__ import annotations
@@ -17,14 +23,21 @@ from __future__ import annotations
 import os
 import pathlib
 import stat
+import tempfile
 from typing import Final
 
 from implementd.core.geodesy import Datum
 from implementd.core.path import Path
-from implementd.errors import PathError
+from implementd.errors import OutputError, PathError
 from implementd.formats.paths import parse_path, path_format
 
-__all__ = ["DEFAULT_MAX_PATH_BYTES", "load_path", "read_bounded"]
+__all__ = [
+    "DEFAULT_MAX_PATH_BYTES",
+    "load_path",
+    "prepare_output_dir",
+    "prepare_output_file",
+    "read_bounded",
+]
 
 DEFAULT_MAX_PATH_BYTES: Final = 64 * 1024 * 1024
 """Default bound on a path file's size (``path.max_file_bytes``): about 1.5 10^6 points."""
@@ -127,3 +140,51 @@ def load_path(
         )
     except PathError as err:
         raise PathError(f"{name}: {err}") from err
+
+
+def _not_a_directory(directory: pathlib.Path) -> pathlib.Path | None:
+    """The nearest existing ancestor-or-self of ``directory`` that is not a directory."""
+    for candidate in (directory, *directory.parents):
+        if candidate.exists():
+            return None if candidate.is_dir() else candidate
+    return None
+
+
+def prepare_output_dir(
+    directory: str | os.PathLike[str], *, what: str = "output directory"
+) -> pathlib.Path:
+    """Create ``directory`` (and its parents) and check that a file can be written in it.
+
+    Raises :class:`~implementd.errors.OutputError` naming the directory and the problem.
+    """
+    target = pathlib.Path(directory)
+    blocker = _not_a_directory(target)
+    if blocker is not None:
+        where = "it" if blocker == target else str(blocker)
+        raise OutputError(f"{target}: cannot be the {what}: {where} is a file, not a directory")
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=target, prefix=".implementd-probe-"):
+            pass
+    except OSError as err:
+        raise OutputError(f"{target}: cannot write the {what}: {err.strerror or err}") from err
+    return target
+
+
+def prepare_output_file(
+    file: str | os.PathLike[str], *, force: bool = False, what: str = "output file"
+) -> pathlib.Path:
+    """Check that ``file`` can be written (see the module docstring); its directory is created.
+
+    Raises :class:`~implementd.errors.OutputError`: ``file`` is a directory, exists (without
+    ``force``), or its directory cannot be written.
+    """
+    target = pathlib.Path(file)
+    if target.is_dir():
+        raise OutputError(
+            f"{target}: is a directory, not a file (give a file name, e.g. {target / 'out.csv'})"
+        )
+    if not force and (target.exists() or target.is_symlink()):
+        raise OutputError(f"{target}: exists (use --force to overwrite)")
+    prepare_output_dir(target.parent, what=f"directory of the {what}")
+    return target

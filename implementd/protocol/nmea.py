@@ -48,6 +48,7 @@ __all__ = [
     "RejectReason",
     "Rejected",
     "SpeedReading",
+    "UTF16_HINT",
     "decode_sentence",
     "format_gga",
     "format_hdt",
@@ -61,6 +62,7 @@ DEFAULT_MAX_LINE_LENGTH: Final = 200
 """NMEA 0183 allows 82 characters including CR LF; proprietary sentences run longer."""
 
 _MIN_LINE_LENGTH: Final = 16
+UTF16_HINT: Final = "a NUL byte after '$': the data looks like UTF-16 text; NMEA is ASCII"
 _MAX_IGNORED_KEYS: Final = 64  # bounds the stats dict against checksum-valid noise
 
 KNOT_MPS: Final = 1852.0 / 3600.0
@@ -709,8 +711,9 @@ class NmeaReceiver:
 
     ``stats`` keys: ``accepted.<GGA|HDT|THS|VTG|RMC|AVR|HRP>``, ``rejected.<RejectReason>``,
     ``ignored.<type>`` (at most 64 distinct types, then ``ignored.OTHER``), ``lines``
-    (lines framed, including rejected ones) and ``bytes_discarded`` (bytes outside any line,
-    CR/LF excluded, plus the bytes of overlong lines).
+    (lines framed, including rejected ones), ``bytes_discarded`` (bytes outside any line,
+    CR/LF excluded, plus the bytes of overlong lines) and ``utf16_lines`` (``MALFORMED`` lines
+    that were a ``$`` followed by a NUL byte: UTF-16 text, :data:`UTF16_HINT`).
     """
 
     __slots__ = ("_buf", "_counts", "_last_rejected", "_max", "_state")
@@ -729,6 +732,7 @@ class NmeaReceiver:
         self._counts.update({f"rejected.{r.value}": 0 for r in RejectReason})
         self._counts["lines"] = 0
         self._counts["bytes_discarded"] = 0
+        self._counts["utf16_lines"] = 0
         self._last_rejected: Rejected | None = None
 
     @property
@@ -788,7 +792,11 @@ class NmeaReceiver:
                     buf.append(_DOLLAR)
                     pos = end + 1
                 else:  # binary byte: the line is broken; HUNT will count the byte
-                    self._emit(events, terminated=False, received_at=received_at)
+                    # "$" then NUL is how UTF-16 text ("$\0G\0", "\0$\0G") frames: say so
+                    utf16 = stop == 0 and len(buf) == 1
+                    if utf16:
+                        self._counts["utf16_lines"] += 1
+                    self._emit(events, terminated=False, received_at=received_at, utf16=utf16)
                     self._state = _HUNT
                     pos = end
             else:  # _DISCARD
@@ -815,10 +823,12 @@ class NmeaReceiver:
         self._counts[f"rejected.{rejected.reason.value}"] += 1
         self._last_rejected = rejected
 
-    def _emit(self, events: list[NmeaEvent], *, terminated: bool, received_at: float) -> None:
+    def _emit(
+        self, events: list[NmeaEvent], *, terminated: bool, received_at: float, utf16: bool = False
+    ) -> None:
         buf = self._buf
         if not terminated and (len(buf) < 4 or buf[-3] != 0x2A):  # no "*hh" at the end
-            detail = "truncated: no terminator and no *hh"
+            detail = UTF16_HINT if utf16 else "truncated: no terminator and no *hh"
             self._reject(Rejected(RejectReason.MALFORMED, detail, "", received_at))
             return
         result = decode_sentence(buf.decode("ascii"), received_at)
