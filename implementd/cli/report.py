@@ -1,7 +1,9 @@
 """``implementd report FILE... -o DIR``: the paper's figures from telemetry files.
 
 The figures (PNG) are drawn by :mod:`implementd.formats.figures` from simulated or recorded
-telemetry; each file written is printed.
+telemetry; each file written is printed. ``-o`` is checked (created, written to) before any
+file is read; a file with nothing to draw is an error (exit 2), rows left out of the figures
+(an infinite value, a last line cut short) a warning on stderr.
 """
 
 from __future__ import annotations
@@ -19,8 +21,16 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 
 def run(args: argparse.Namespace) -> int:
-    from implementd.formats.figures import write_report
+    import sys
 
-    for written in write_report(args.files, args.output):
+    from implementd.formats.figures import write_report
+    from implementd.io.files import prepare_output_dir
+
+    prepare_output_dir(args.output, what="figure directory")
+    for written in write_report(
+        args.files,
+        args.output,
+        warn=lambda message: print(f"implementd report: warning: {message}", file=sys.stderr),
+    ):
         print(written)
     return 0

@@ -59,7 +59,14 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         action="store_true",
         help="extended-model laws with the sliding observer (plain until it converges)",
     )
-    sim.add_argument("--out", help="telemetry CSV (one file per run, suffixed, when several)")
+    sim.add_argument(
+        "--out",
+        help="telemetry CSV; with several runs one file per run, named after what varies "
+        "(law, Ts, Ty, and speed, grip, seed, slip when a run sets them)",
+    )
+    sim.add_argument(
+        "--force", action="store_true", help="overwrite telemetry files that already exist"
+    )
     sim.add_argument(
         "--live", action="store_true", help="run in real time against a daemon (pty + CAN)"
     )
@@ -69,13 +76,78 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
     sim.add_argument("--can-interface", default="socketcan", help="--live: python-can interface")
     sim.add_argument("--can-channel", default="vcan0", help="--live: CAN channel")
     sim.add_argument(
-        "--speed", type=float, help="--live: forward speed (m/s), default the scenario's"
+        "--speed",
+        type=float,
+        help="forward speed (m/s, 0.05..15) replacing every segment's; default the scenario's",
     )
     sim.add_argument("--duration", type=float, help="--live: stop after this many seconds")
     sim.set_defaults(handler=run)
 
 
+SEED_RANGE = (0, 2**32 - 1)  # the scenario's sensors.seed
+SPEED_RANGE = (0.05, 15.0)  # m/s, a segment's speed
+
+
+def check_arguments(args: argparse.Namespace) -> None:
+    """Refuse, before anything runs, values the scenario's own keys would refuse."""
+    import math
+
+    from implementd.errors import UsageError
+
+    if args.seed is not None and not SEED_RANGE[0] <= args.seed <= SEED_RANGE[1]:
+        raise UsageError(f"--seed must be in [0, {SEED_RANGE[1]}], got {args.seed}")
+    if args.speed is not None and not (
+        math.isfinite(args.speed) and SPEED_RANGE[0] <= args.speed <= SPEED_RANGE[1]
+    ):
+        raise UsageError(
+            f"--speed must be in [{SPEED_RANGE[0]:g}, {SPEED_RANGE[1]:g}] m/s, got {args.speed}"
+        )
+    if args.duration is not None:
+        if not args.live:
+            raise UsageError("--duration applies to --live only (offline, the path's end ends a run)")
+        if not (math.isfinite(args.duration) and args.duration > 0.0):
+            raise UsageError(f"--duration must be > 0 s, got {args.duration}")
+    for option, value in (("--ts", args.ts), ("--ty", args.ty)):
+        if value is not None and not math.isfinite(value):
+            raise UsageError(f"{option} must be a finite number, got {value}")
+
+
+def run_file(out: Path, run: Run, *, several: bool) -> Path:
+    """``--out`` for ``run``: as given for one run; for several, suffixed with every parameter
+    a run can vary, so that no two runs (and no two invocations that differ) share a file."""
+    if not several:
+        return out
+    parts = [run.law.value, f"ts{run.implement.ts:+.2f}", f"ty{run.implement.ty:+.2f}"]
+    if run.speed is not None:
+        parts.append(f"v{run.speed:g}")
+    if run.grip is not None:
+        parts.append(f"grip-{run.grip}")
+    if run.seed is not None:
+        parts.append(f"seed{run.seed}")
+    if run.slip_compensation is not None:
+        parts.append("slip" if run.slip_compensation else "plain")
+    return out.with_name(f"{out.stem}-{'-'.join(parts)}{out.suffix or '.csv'}")
+
+
+def prepare_outputs(out: str | None, runs: list[Run], *, force: bool) -> list[Path | None]:
+    """The telemetry file of each run, each checked before any run starts (OutputError)."""
+    from implementd.errors import OutputError
+    from implementd.io.files import prepare_output_file
+
+    if out is None:
+        return [None] * len(runs)
+    files = [run_file(Path(out), run, several=len(runs) > 1) for run in runs]
+    if len(set(files)) < len(files):
+        raise OutputError(f"--out {out}: two runs would write the same file")
+    if len(files) > 1 and Path(out).is_dir():
+        raise OutputError(f"{out}: is a directory, not a file (give a name, e.g. {out}/run.csv)")
+    for file in files:
+        prepare_output_file(file, force=force, what="telemetry file")
+    return list(files)
+
+
 def run(args: argparse.Namespace) -> int:
+    check_arguments(args)
     if args.live and args.law == "optimal":
         import sys
 
@@ -106,6 +178,7 @@ def _run_optimal(args: argparse.Namespace, scenario: Scenario) -> int:
             args.ty if args.ty is not None else implement.ty,
             "cli",
         )
+    (out,) = prepare_outputs(args.out, [Run(LawName.PREDICTIVE, implement)], force=args.force)
     noise_free = quiet(scenario)
     print(f"scenario {scenario.name}: {scenario.description}")
     print("the limit: steering minimising the integral of y_T^2 over the path, noise-free,")
@@ -121,19 +194,21 @@ def _run_optimal(args: argparse.Namespace, scenario: Scenario) -> int:
         f"{'optimal':<18} {implement.ts:>+6.2f} {implement.ty:>+6.2f} "
         f"{stats.median:>8.3f} {stats.p95:>8.3f} {stats.max:>8.3f}  {limit.iterations}"
     )
-    if args.out is not None:
-        write_telemetry(Path(args.out), limit.result.rows, limit.result.meta)
-        print(f"  telemetry: {args.out}")
+    if out is not None:
+        write_telemetry(out, limit.result.rows, limit.result.meta)
+        print(f"  telemetry: {out}")
     print("|y_T| in metres (exact projection of the implement point onto the path)")
     return 0
 
 
 def _run_offline(args: argparse.Namespace) -> int:
     from implementd.core.geometry import ImplementGeometry
+    from implementd.cli.progress import progress
     from implementd.sim.offline import error_stats, simulate, tool_errors, write_result
     from implementd.sim.scenario import Run, load_scenario
 
-    scenario = load_scenario(args.scenario)
+    with progress(f"loading {args.scenario}"):
+        scenario = load_scenario(args.scenario)
     if args.seed is not None:
         scenario = replace(scenario, sensors=replace(scenario.sensors, seed=args.seed))
     if args.law == "optimal":
@@ -158,13 +233,17 @@ def _run_offline(args: argparse.Namespace) -> int:
         runs = list(dict.fromkeys(runs))
     if args.slip_compensation:
         runs = [replace(run, slip_compensation=True) for run in runs]
+    if args.speed is not None:
+        runs = list(dict.fromkeys(replace(run, speed=args.speed) for run in runs))
+    files = prepare_outputs(args.out, runs, force=args.force)
     print(f"scenario {scenario.name}: {scenario.description}")
     print(
         f"{'law':<18} {'Ts':>6} {'Ty':>6} {'median':>8} {'p95':>8} {'max':>8}  "
         f"{'end':<10} hold-ticks"
     )
-    for run in runs:
-        result = simulate(scenario, run)
+    for run, out in zip(runs, files, strict=True):
+        with progress(f"running {run.law.value} Ts {run.implement.ts:+.2f} m"):
+            result = simulate(scenario, run)
         stats = error_stats(tool_errors(result))
         print(
             f"{run.law.value:<18} {run.implement.ts:>+6.2f} {run.implement.ty:>+6.2f} "
@@ -174,12 +253,7 @@ def _run_offline(args: argparse.Namespace) -> int:
         if args.slip_compensation and result.sliding:
             active = sum(1 for row in result.sliding if row.compensation.value == "active")
             print(f"  extended-model form on {100.0 * active / len(result.sliding):.0f} % of ticks")
-        if args.out is not None:
-            out = Path(args.out)
-            if len(runs) > 1:
-                out = out.with_name(
-                    f"{out.stem}-{run.law.value}-ts{run.implement.ts:+.2f}{out.suffix or '.csv'}"
-                )
+        if out is not None:
             write_result(out, result)
             print(f"  telemetry: {out}")
     print("|y_T| in metres (exact projection of the implement point onto the path)")
@@ -194,6 +268,7 @@ def _run_live(args: argparse.Namespace) -> int:
 
     configure_logging(level="info")
     scenario, run = pick_run(args.scenario, args.law)
+    (out,) = prepare_outputs(args.out, [run], force=args.force)
     vehicle = LiveVehicle(
         scenario,
         run,
@@ -212,10 +287,9 @@ def _run_live(args: argparse.Namespace) -> int:
         f"{report.setpoints_enabled}, disabled {report.setpoints_disabled}, "
         f"rejected {report.setpoints_rejected}"
     )
-    if args.out is not None:
+    if out is not None:
         from implementd.formats.telemetry import write_telemetry
 
-        write_telemetry(
-            Path(args.out), report.rows, {"label": f"live {run.law.value}", "law": run.law.value}
-        )
+        write_telemetry(out, report.rows, {"label": f"live {run.law.value}", "law": run.law.value})
+        print(f"  telemetry: {out}")
     return 0

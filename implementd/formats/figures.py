@@ -7,13 +7,16 @@ Figures (PNG, matplotlib's Agg backend, no display needed):
 - ``tool_error_by_law.png``: box plots of |y_T| per file (Fig. 4, right);
 - ``tool_error_vs_ts.png``: box plots of |y_T| against Ts when the files differ in Ts (Fig. 5).
 
-Files are labelled from their ``.meta.json`` sidecar (law and geometry), or by file name.
+Files are labelled from their ``.meta.json`` sidecar (law and geometry), or by file name. A
+file with nothing to draw (only the header, or no row with a finite s and y_T) is refused with
+a :class:`~implementd.errors.TelemetryError` naming it; rows left out of the figures (an
+infinite value, a last line cut short) are reported through ``warn``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -61,11 +64,40 @@ def _shade_segments(axes: Axes, spans: list[tuple[str, float, float]]) -> None:
         )
 
 
-def write_report(files: Sequence[str | Path], out_dir: str | Path) -> list[Path]:
+def _check_drawable(run: Telemetry, source: Path, warn: Callable[[str], None]) -> None:
+    """Refuse a file with nothing to draw; say which rows the figures leave out."""
+    if len(run) == 0:
+        raise TelemetryError(f"{source}: no data rows (only the header): nothing to draw")
+    drawn = np.isfinite(run.columns["s"]) & np.isfinite(run.columns["tool_err"])
+    if not drawn.any():
+        raise TelemetryError(
+            f"{source}: no row with a finite s and y_T (tool_err) among {len(run)}: nothing to draw"
+        )
+    infinite = np.zeros(len(run), dtype=bool)
+    for values in run.columns.values():
+        infinite |= np.isinf(values)
+    if infinite.any():
+        first = int(np.flatnonzero(infinite)[0]) + 2  # line numbers: the header is line 1
+        warn(
+            f"{source}: {int(infinite.sum())} row(s) with an infinite value (first on line "
+            f"{first}) left out of the figures"
+        )
+    if run.partial_line:
+        warn(f"{source}: the last line is cut short (no newline at its end): left out")
+
+
+def write_report(
+    files: Sequence[str | Path],
+    out_dir: str | Path,
+    *,
+    warn: Callable[[str], None] = lambda message: None,
+) -> list[Path]:
     """Draw the figures for ``files`` into ``out_dir``; returns the paths written."""
     if not files:
         raise TelemetryError("no telemetry file to report on")
     runs = [read_telemetry(file) for file in files]
+    for run, file in zip(runs, files, strict=True):
+        _check_drawable(run, Path(file), warn)
     spans = _segment_spans(runs[0], Path(files[0]))
     target = Path(out_dir)
     target.mkdir(parents=True, exist_ok=True)
