@@ -10,7 +10,8 @@ since the robot's devices need not exist where the check runs.
 Each check prints one line, ``OK``, ``WARN``, ``FAIL`` or ``SKIP`` (not applicable), then a
 summary. What fails is what would stop the daemon or keep it from ever engaging: a DBC it
 cannot use, a path file that does not load or has no datum, a broken preset file, the active
-implement violating H5 on the path. A preset that violates H5 is a warning (the daemon refuses
+implement violating H5 on the path, a state or telemetry file below a regular file (no
+directory can ever be made there). A preset that violates H5 is a warning (the daemon refuses
 to select it on this path, but runs).
 
 Exit status: 0 when nothing failed (warnings allowed), 1 when a check failed, 2 when the
@@ -164,7 +165,8 @@ def _check_state(config: DaemonConfig, checks: list[Check], curvature: float | N
 
 
 def _check_path(config: DaemonConfig, checks: list[Check]) -> Path | None:
-    from implementd.io.files import load_path
+    from implementd.cli.progress import progress
+    from implementd.io.files import load_configured_path
 
     file = config.path.file
     if file is None:
@@ -177,12 +179,8 @@ def _check_path(config: DaemonConfig, checks: list[Check]) -> Path | None:
         )
         return None
     try:
-        path = load_path(
-            file,
-            spacing=config.path.spacing,
-            smoothing_length=config.path.smoothing_length,
-            max_bytes=config.path.max_file_bytes,
-        )
+        with progress(f"loading path {file}"):
+            path = load_configured_path(file, config.path)
     except ImplementdError as err:
         checks.append(Check("path", Status.FAIL, str(err)))
         return None
@@ -224,11 +222,18 @@ def _check_presets(config: DaemonConfig, checks: list[Check]) -> Mapping[str, Im
     return presets
 
 
-def _writable_ancestor(path: FilePath) -> FilePath | None:
-    """The nearest existing ancestor directory of ``path`` if it is writable, else None."""
+def _output_problem(path: FilePath) -> tuple[Status, str] | None:
+    """Why the daemon could not write ``path``, or None: an ancestor that is a file (FAIL: no
+    directory can be created there), or the nearest existing directory not writable (WARN)."""
+    if path.is_dir():
+        return Status.FAIL, f"{path}: is a directory, not a file"
     for parent in path.parents:
+        if parent.exists() and not parent.is_dir():
+            return Status.FAIL, f"{path}: {parent} is a file, not a directory"
         if parent.is_dir():
-            return parent if os.access(parent, os.W_OK | os.X_OK) else None
+            if os.access(parent, os.W_OK | os.X_OK):
+                return None
+            return Status.WARN, f"{path}: its directory is not writable by this user"
     return None
 
 
@@ -291,10 +296,9 @@ def _check_environment(config: DaemonConfig, checks: list[Check]) -> None:
     ):
         if file is None:
             continue
-        if _writable_ancestor(file) is None:
-            checks.append(
-                Check(name, Status.WARN, f"{file}: its directory is not writable by this user")
-            )
+        problem = _output_problem(file)
+        if problem is not None:
+            checks.append(Check(name, *problem))
         else:
             checks.append(Check(name, Status.OK, str(file)))
 

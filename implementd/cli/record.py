@@ -74,8 +74,8 @@ def run(args: argparse.Namespace) -> int:
                 force=args.force,
             )
         )
-    except FileExistsError:
-        print(f"implementd: error: {args.out} exists (use --force to overwrite)", file=sys.stderr)
+    except FileExistsError:  # created between the check and the open
+        print(f"implementd: error: {args.out}: exists (use --force to overwrite)", file=sys.stderr)
         return EXIT_USAGE
     except (ImplementdError, OSError) as err:
         print(f"implementd: error: {err}", file=sys.stderr)

@@ -99,6 +99,8 @@ class PathConfig:
     smoothing_length: float = 4.0
     capture_distance: float = 5.0
     max_file_bytes: int = 64 * 1024 * 1024
+    max_points: int = 2_000_000
+    max_length: float = 100_000.0  # m
 
 
 @dataclass(frozen=True, slots=True)
@@ -281,12 +283,16 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
     tt.finish()
 
     pt = root.table("path")
+    if "file" in pt and not pt.string("file").strip():
+        raise pt.fail("file", "is empty: leave the key out to start without a path")
     path = PathConfig(
         file=_resolve(base, pt.string("file")) if "file" in pt else None,
         spacing=pt.number("spacing", 0.1, low=0.01, high=1.0, unit="m"),
         smoothing_length=pt.number("smoothing_length", 4.0, low=0.0, high=50.0, unit="m"),
         capture_distance=pt.number("capture_distance", 5.0, low=0.1, high=100.0, unit="m"),
         max_file_bytes=pt.integer("max_file_bytes", 64 * 1024 * 1024, low=1024, high=2**40),
+        max_points=pt.integer("max_points", 2_000_000, low=2, high=10**9),
+        max_length=pt.number("max_length", 100_000.0, low=1.0, high=1e7, unit="m"),
     )
     pt.finish()
 

@@ -16,6 +16,7 @@ import re
 import tomllib
 from array import array
 from collections.abc import Sequence
+from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Final
 
@@ -32,6 +33,9 @@ from implementd.core.path import Path
 from implementd.errors import PathError
 
 __all__ = [
+    "DEFAULT_MAX_LENGTH",
+    "DEFAULT_MAX_POINTS",
+    "PathBounds",
     "PathFormat",
     "decode_path_text",
     "parse_path",
@@ -46,6 +50,49 @@ _H_NAMES = {"height", "h", "alt", "altitude", "height_m"}
 _X_NAMES = {"x", "east", "e", "x_m", "east_m"}
 _Y_NAMES = {"y", "north", "n", "y_m", "north_m"}
 _DATUM_RE = re.compile(r"^#\s*datum\s*:(.*)$", re.IGNORECASE)
+
+
+DEFAULT_MAX_POINTS: Final = 2_000_000
+"""Default bound on the points a path file may hold (``path.max_points``)."""
+DEFAULT_MAX_LENGTH: Final = 100_000.0
+"""Default bound on a path's length in metres (``path.max_length``)."""
+_EARTH_RADIUS: Final = 6_371_008.8  # m, mean radius: great-circle lengths for the bound
+_TANGENT_PLANE_TOLERANCE: Final = 0.01  # an AB line whose plane length is 1 % off is not local
+
+
+@dataclass(frozen=True, slots=True)
+class PathBounds:
+    """How large a path file may be, checked while it is parsed (before smoothing): at most
+    ``max_points`` points, at most ``max_length`` metres along the points as given."""
+
+    max_points: int = DEFAULT_MAX_POINTS
+    max_length: float = DEFAULT_MAX_LENGTH
+
+    def check_points(self, count: int, where: str) -> None:
+        if count > self.max_points:
+            raise PathError(
+                f"{where}: more than {self.max_points} points, the bound (path.max_points)"
+            )
+
+    def check_length(self, length: float) -> None:
+        if not length <= self.max_length:
+            raise PathError(
+                f"{length / 1000.0:.1f} km long along its points, longer than the bound of "
+                f"{self.max_length / 1000.0:g} km (path.max_length)"
+            )
+
+
+def _great_circle_length(lat_deg: FloatArray, lon_deg: FloatArray) -> float:
+    """Metres along consecutive points on the mean sphere (haversine; 0.5 % is enough here)."""
+    lat, lon = np.radians(lat_deg), np.radians(lon_deg)
+    half = np.sin(np.diff(lat) / 2.0) ** 2 + np.cos(lat[:-1]) * np.cos(lat[1:]) * (
+        np.sin(np.diff(lon) / 2.0) ** 2
+    )
+    return float((2.0 * _EARTH_RADIUS * np.arcsin(np.sqrt(np.clip(half, 0.0, 1.0)))).sum())
+
+
+def _plane_length(points: FloatArray) -> float:
+    return float(np.hypot(*np.diff(points, axis=0).T).sum())
 
 
 class PathFormat(StrEnum):
@@ -97,11 +144,13 @@ def parse_path(
     spacing: float = 0.1,
     smoothing_length: float = 4.0,
     datum: Datum | None = None,
+    bounds: PathBounds | None = None,
 ) -> Path:
     """Parse a path file's content (docs/paths.md) and build the path (smoothed and indexed).
 
     ``name`` is the path's name unless the file gives one (GeoJSON ``properties.name``, AB-line
-    ``name``); ``datum`` is the frame the caller wants the path in (docs/paths.md, "Datum").
+    ``name``); ``datum`` is the frame the caller wants the path in (docs/paths.md, "Datum");
+    ``bounds`` (default :class:`PathBounds`) are checked before any smoothing.
     """
     text = decode_path_text(data) if isinstance(data, bytes) else data
     parsers = {
@@ -109,7 +158,9 @@ def parse_path(
         PathFormat.GEOJSON: _load_geojson,
         PathFormat.AB_LINE: _load_ab_toml,
     }
-    return parsers[fmt](text, name, spacing, smoothing_length, datum)
+    return parsers[fmt](
+        text, name, spacing, smoothing_length, datum, bounds if bounds is not None else PathBounds()
+    )
 
 
 def _parse_datum_values(values: Sequence[object], where: str) -> Datum:
@@ -173,6 +224,7 @@ def _load_csv(
     spacing: float,
     smoothing_length: float,
     datum: Datum | None,
+    bounds: PathBounds,
 ) -> Path:
     # One pass, values straight into a float array: no per-row containers are kept, so a
     # 10^6-line file neither costs a list of 10^6 lists nor triggers full garbage collections
@@ -201,6 +253,8 @@ def _load_csv(
         if cols is None:
             geodetic, cols = _csv_columns([f.strip().lower() for f in fields], lineno)
             continue
+        if rows == bounds.max_points:
+            bounds.check_points(rows + 1, f"line {lineno}")
         for cname, ci in cols:
             field = fields[ci].strip() if ci < len(fields) else ""
             if not field:
@@ -208,8 +262,11 @@ def _load_csv(
             try:
                 val = float(field)
             except ValueError as err:
+                hint = (
+                    " (fields are separated by ';': path CSV files use ',')" if ";" in field else ""
+                )
                 raise PathError(
-                    f"line {lineno}: field {cname!r} is not a number: {field!r}"
+                    f"line {lineno}: field {cname!r} is not a number: {field!r}{hint}"
                 ) from err
             if not math.isfinite(val):
                 raise PathError(f"line {lineno}: field {cname!r} is not finite: {field!r}")
@@ -222,6 +279,9 @@ def _load_csv(
     if rows < 2:
         raise PathError(f"needs at least 2 points, got {rows}")
     table = np.frombuffer(values, dtype=np.float64).reshape(rows, len(cols))
+    bounds.check_length(
+        _great_circle_length(table[:, 0], table[:, 1]) if geodetic else _plane_length(table)
+    )
     if geodetic:
         return Path.from_geodetic(
             table[:, 0],
@@ -272,6 +332,7 @@ def _load_geojson(
     spacing: float,
     smoothing_length: float,
     datum: Datum | None,
+    bounds: PathBounds,
 ) -> Path:
     try:
         doc = json.loads(text)
@@ -325,8 +386,10 @@ def _load_geojson(
         )
     if len(pos) < 2:
         raise PathError(f"{where}: needs at least 2 positions, got {len(pos)}")
+    bounds.check_points(len(pos), where)
     lon = np.array([p[0] for p in pos])
     lat = np.array([p[1] for p in pos])
+    bounds.check_length(_great_circle_length(lat, lon))
     heights = [p[2] for p in pos]
     h = None if any(v is None for v in heights) else np.array(heights, dtype=np.float64)
     return Path.from_geodetic(
@@ -352,8 +415,9 @@ def _load_ab_toml(
     spacing: float,
     smoothing_length: float,
     datum: Datum | None,
+    bounds: PathBounds,
 ) -> Path:
-    del smoothing_length  # a straight line needs none
+    del smoothing_length  # a straight line needs none; two points are within any max_points
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
@@ -392,12 +456,27 @@ def _load_ab_toml(
             bx, by, _ = geodetic_to_enu(b[0], b[1], b[2] if len(b) == 3 else h0, geo_frame)
         except PathError as err:
             raise PathError(f"[ab_line]: {err}") from err
+        apart = _great_circle_length(np.array([a[0], b[0]]), np.array([a[1], b[1]]))
+        try:
+            bounds.check_length(apart)
+        except PathError as err:
+            raise PathError(f"[ab_line] a to b: {err}") from err
+        plane = math.hypot(bx - ax, by - ay)
+        if abs(plane - apart) > _TANGENT_PLANE_TOLERANCE * apart:
+            raise PathError(
+                f"[ab_line] a and b are {apart / 1000.0:.1f} km apart on the Earth but "
+                f"{plane / 1000.0:.1f} km on the local plane: too far apart for a field line"
+            )
         return Path.ab_line((ax, ay), (bx, by), datum=geo_frame, spacing=spacing, name=name)
     if len(a) != 2 or len(b) != 2:
         raise PathError("[ab_line] a_enu and b_enu must be [x, y]")
     if file_datum is None and datum is None:
         raise PathError("[ab_line] a_enu/b_enu need a datum (datum = [lat, lon, height])")
     pts = np.array([a, b])
+    try:
+        bounds.check_length(_plane_length(pts))
+    except PathError as err:
+        raise PathError(f"[ab_line] a_enu to b_enu: {err}") from err
     frame: Datum | None = file_datum
     if datum is not None:
         if file_datum is not None:

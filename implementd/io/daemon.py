@@ -59,7 +59,7 @@ from implementd.io.can_io import LOG_SUMMARY_INTERVAL, CanLink, CanSettings
 from implementd.io.control_server import ControlServer, ControlServerSettings
 from implementd.io.dbc_file import load_protocol
 from implementd.io.effects import EffectRunner
-from implementd.io.files import load_path
+from implementd.io.files import load_configured_path
 from implementd.io.reload import plan_reload, read_for_reload
 from implementd.io.sd_notify import SdNotifier
 from implementd.io.serial_gnss import GnssSerialSource, SerialSettings
@@ -142,12 +142,7 @@ class Daemon:
         # The DBC only for the DBC contract: an ISOBUS configuration need not name one.
         protocol = load_protocol(config.can.dbc) if config.can.protocol == "dbc" else None
         if path is None and config.path.file is not None:
-            path = load_path(
-                config.path.file,
-                spacing=config.path.spacing,
-                smoothing_length=config.path.smoothing_length,
-                max_bytes=config.path.max_file_bytes,
-            )
+            path = load_configured_path(config.path.file, config.path)
         # the checked DBC (vehicle-side encoders for tools and tests); None with ISOBUS
         self.protocol: CanProtocol | None = protocol
         self.vehicle: VehicleProtocol = (
@@ -168,12 +163,7 @@ class Daemon:
         # Path loads (in a child process) and state writes requested over the socket run off
         # the loop.
         self.effects = EffectRunner(
-            load_path=functools.partial(
-                load_path,
-                spacing=config.path.spacing,
-                smoothing_length=config.path.smoothing_length,
-                max_bytes=config.path.max_file_bytes,
-            ),
+            load_path=functools.partial(load_configured_path, settings=config.path),
             state_store=store,
             isolate=True,
         )

@@ -24,15 +24,19 @@ import os
 import pathlib
 import stat
 import tempfile
-from typing import Final
+from typing import TYPE_CHECKING, Final
 
 from implementd.core.geodesy import Datum
 from implementd.core.path import Path
 from implementd.errors import OutputError, PathError
-from implementd.formats.paths import parse_path, path_format
+from implementd.formats.paths import PathBounds, parse_path, path_format
+
+if TYPE_CHECKING:
+    from implementd.formats.config import PathConfig
 
 __all__ = [
     "DEFAULT_MAX_PATH_BYTES",
+    "load_configured_path",
     "load_path",
     "prepare_output_dir",
     "prepare_output_file",
@@ -111,11 +115,14 @@ def load_path(
     smoothing_length: float = 4.0,
     datum: Datum | None = None,
     max_bytes: int = DEFAULT_MAX_PATH_BYTES,
+    bounds: PathBounds | None = None,
 ) -> Path:
     """Read and parse a path file (CSV, GeoJSON or AB-line TOML, docs/paths.md).
 
     Blocks on the disk and on the smoothing (seconds for 10^6 points): not for an event loop.
     Every error is a :class:`~implementd.errors.PathError` whose message starts with the file.
+    ``bounds`` (points, length; default :class:`~implementd.formats.paths.PathBounds`) are
+    checked while the file is parsed, before the smoothing that costs time and memory.
     """
     name = os.fspath(file)
     try:
@@ -137,9 +144,21 @@ def load_path(
             spacing=spacing,
             smoothing_length=smoothing_length,
             datum=datum,
+            bounds=bounds,
         )
     except PathError as err:
         raise PathError(f"{name}: {err}") from err
+
+
+def load_configured_path(file: str | os.PathLike[str], settings: PathConfig) -> Path:
+    """:func:`load_path` with the ``[path]`` settings (spacing, smoothing, every bound)."""
+    return load_path(
+        file,
+        spacing=settings.spacing,
+        smoothing_length=settings.smoothing_length,
+        max_bytes=settings.max_file_bytes,
+        bounds=PathBounds(max_points=settings.max_points, max_length=settings.max_length),
+    )
 
 
 def _not_a_directory(directory: pathlib.Path) -> pathlib.Path | None:

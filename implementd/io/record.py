@@ -15,8 +15,9 @@ comment line before the point that ends it.
 Recording stops on SIGINT or SIGTERM or after ``--duration`` s; then a summary is printed
 (points, length, epochs skipped and why, gaps) and OUT is loaded back with the daemon's path
 settings to say whether it can be followed (length, smallest radius, H5 for the configured
-implement). OUT is never overwritten unless ``--force`` is given; a recording that kept no
-point leaves no file.
+implement). OUT is never overwritten unless ``--force`` is given, and is checked before the port
+is opened (a directory, a missing or unwritable place: one line, exit 2); a port that does not
+exist yet is said to be waited for at once; a recording that kept no point leaves no file.
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ from implementd.core.recorder import (
 )
 from implementd.errors import ImplementdError
 from implementd.formats.config import DaemonConfig
-from implementd.io.files import load_path
+from implementd.io.files import load_configured_path, prepare_output_file
 from implementd.io.serial_gnss import GnssSerialSource, SerialSettings
 from implementd.protocol.gnss import GnssReceiver, make_receiver
 from implementd.protocol.nmea import NmeaEvent, NmeaReceiver
@@ -130,6 +131,7 @@ async def record(
         max_line_length=config.gnss.max_line_length,
         baseline_azimuth=config.gnss.baseline_azimuth,
     )
+    prepare_output_file(out_file, force=force, what="recording")
     handle = out_file.open("w" if force else "x", encoding="utf-8", newline="\n")
     sink = _CsvSink(handle, clock)
     stop = stop if stop is not None else asyncio.Event()
@@ -180,6 +182,13 @@ async def record(
             "baud; Ctrl-C to stop",
             file=out,
         )
+        if "://" not in settings.port and not os.path.exists(settings.port):
+            print(
+                f"  {settings.port} does not exist (yet): waiting for it to appear "
+                "(receiver unplugged? another port with --port)",
+                file=out,
+                flush=True,
+            )
         task = asyncio.create_task(source.run(), name="gnss")
         waiter = asyncio.create_task(stop.wait())
         began = loop.time()
@@ -288,9 +297,7 @@ def _summarise(
         message = f"nothing recorded (no RTK-fixed epoch): {file} removed"
     else:
         try:
-            path = load_path(
-                file, spacing=config.path.spacing, smoothing_length=config.path.smoothing_length
-            )
+            path = load_configured_path(file, config.path)
         except ImplementdError as err:
             message = f"{file} does not load as a path: {err}"
         else:
