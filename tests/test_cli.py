@@ -101,7 +101,7 @@ def test_sim_prints_the_table_and_writes_one_csv_per_run(
         assert fields[6] == "ok"
         assert int(fields[7]) == result.cannot_command_ticks
 
-        file = out.with_name(f"tele-{run.law.value}-ts-2.50.csv")
+        file = out.with_name(f"tele-{run.law.value}-ts-2.50-ty-0.50.csv")
         assert f"  telemetry: {file}" in lines
         text = file.read_text(encoding="utf-8").splitlines()
         assert text[0] == HEADER_LINE
@@ -118,10 +118,10 @@ def test_sim_prints_the_table_and_writes_one_csv_per_run(
         )
     assert sorted(p.name for p in out.parent.iterdir()) == sorted(
         [
-            "tele-backstepping-ts-2.50.csv",
-            "tele-backstepping-ts-2.50.csv.meta.json",
-            "tele-classical-ts-2.50.csv",
-            "tele-classical-ts-2.50.csv.meta.json",
+            "tele-backstepping-ts-2.50-ty-0.50.csv",
+            "tele-backstepping-ts-2.50-ty-0.50.csv.meta.json",
+            "tele-classical-ts-2.50-ty-0.50.csv",
+            "tele-classical-ts-2.50-ty-0.50.csv.meta.json",
         ]
     )
 

@@ -19,9 +19,10 @@ each with ``file``, ``line`` (1-based physical line on which the sentence ended)
 the line that completed the sentence (a monotonic counter, not seconds); it is printed as
 ``offset``. After each file comes ``{"type": "summary", ...}`` with the receiver's counters:
 accepted per sentence type, rejected per reason (all reasons, zeros included), ignored per
-sentence type, ``bytes_discarded``, plus ``comments``, ``bytes`` and ``utf16_lines`` (lines
-that looked like UTF-16 text; a hint for such a file also goes to stderr); with UBX decoding
-also ``ubx`` (``frames``, and accepted/rejected/ignored per message, ``bytes_discarded``) and
+sentence type, ``bytes_discarded``, plus ``comments``, ``bytes`` and ``nul_after_dollar``
+(lines that were ``$`` then NUL; when nothing else decoded, the file is taken for UTF-16 text
+and a hint goes to stderr); with UBX decoding also ``ubx`` (``frames``, and
+accepted/rejected/ignored per message, ``bytes_discarded``) and
 ``superseded`` (NMEA events dropped because UBX delivered that kind, see
 :mod:`implementd.protocol.gnss`).
 
@@ -196,7 +197,7 @@ def _decode_file(
         "rejected": {r.value: stats.get(f"rejected.{r.value}", 0) for r in RejectReason},
         "ignored": {k[8:]: v for k, v in stats.items() if k.startswith("ignored.")},
         "bytes_discarded": stats["bytes_discarded"],
-        "utf16_lines": stats.get("utf16_lines", 0),
+        "nul_after_dollar": stats.get("nul_after_dollar", 0),
     }
     if isinstance(receiver, GnssReceiver):
         ubx = {k[4:]: v for k, v in stats.items() if k.startswith("ubx.")}
@@ -209,7 +210,11 @@ def _decode_file(
         }
         summary["superseded"] = {k[11:]: v for k, v in stats.items() if k.startswith("superseded.")}
     _write(out, summary)
-    return int(summary["utf16_lines"])
+    # UTF-16 text: every '$' is followed by a NUL and nothing decodes (binary between
+    # sentences, as in a u-blox log, has some such lines beside decoded ones)
+    decoded = sum(summary["accepted"].values()) + sum(summary["ignored"].values())
+    decoded += sum(summary.get("ubx", {}).get("accepted", {}).values())
+    return int(summary["nul_after_dollar"]) if decoded == 0 else 0
 
 
 def run(
@@ -242,8 +247,9 @@ def run(
             continue
         if utf16:
             err.write(
-                f"implementd gnss decode: {name}: {utf16} line(s) rejected MALFORMED look like "
-                "UTF-16 text (a NUL after '$'); NMEA is ASCII: convert it, e.g. "
+                f"implementd gnss decode: {name}: nothing decoded and {utf16} line(s) rejected "
+                "MALFORMED with a NUL after '$': it looks like UTF-16 text, but NMEA is ASCII; "
+                "convert it, e.g. "
                 "iconv -f UTF-16 -t ASCII\n"
             )
     return status

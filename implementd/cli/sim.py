@@ -104,7 +104,9 @@ def check_arguments(args: argparse.Namespace) -> None:
         )
     if args.duration is not None:
         if not args.live:
-            raise UsageError("--duration applies to --live only (offline, the path's end ends a run)")
+            raise UsageError(
+                "--duration applies to --live only (offline, the path's end ends a run)"
+            )
         if not (math.isfinite(args.duration) and args.duration > 0.0):
             raise UsageError(f"--duration must be > 0 s, got {args.duration}")
     for option, value in (("--ts", args.ts), ("--ty", args.ty)):
@@ -202,8 +204,8 @@ def _run_optimal(args: argparse.Namespace, scenario: Scenario) -> int:
 
 
 def _run_offline(args: argparse.Namespace) -> int:
-    from implementd.core.geometry import ImplementGeometry
     from implementd.cli.progress import progress
+    from implementd.core.geometry import ImplementGeometry
     from implementd.sim.offline import error_stats, simulate, tool_errors, write_result
     from implementd.sim.scenario import Run, load_scenario
 

@@ -38,6 +38,7 @@ from implementd.errors import NmeaFormatError
 
 __all__ = [
     "DEFAULT_MAX_LINE_LENGTH",
+    "UTF16_HINT",
     "FixQuality",
     "GgaFix",
     "HeadingReading",
@@ -48,7 +49,6 @@ __all__ = [
     "RejectReason",
     "Rejected",
     "SpeedReading",
-    "UTF16_HINT",
     "decode_sentence",
     "format_gga",
     "format_hdt",
@@ -62,7 +62,7 @@ DEFAULT_MAX_LINE_LENGTH: Final = 200
 """NMEA 0183 allows 82 characters including CR LF; proprietary sentences run longer."""
 
 _MIN_LINE_LENGTH: Final = 16
-UTF16_HINT: Final = "a NUL byte after '$': the data looks like UTF-16 text; NMEA is ASCII"
+UTF16_HINT: Final = "a NUL byte right after '$': binary, or UTF-16 text (NMEA is ASCII)"
 _MAX_IGNORED_KEYS: Final = 64  # bounds the stats dict against checksum-valid noise
 
 KNOT_MPS: Final = 1852.0 / 3600.0
@@ -712,8 +712,8 @@ class NmeaReceiver:
     ``stats`` keys: ``accepted.<GGA|HDT|THS|VTG|RMC|AVR|HRP>``, ``rejected.<RejectReason>``,
     ``ignored.<type>`` (at most 64 distinct types, then ``ignored.OTHER``), ``lines``
     (lines framed, including rejected ones), ``bytes_discarded`` (bytes outside any line,
-    CR/LF excluded, plus the bytes of overlong lines) and ``utf16_lines`` (``MALFORMED`` lines
-    that were a ``$`` followed by a NUL byte: UTF-16 text, :data:`UTF16_HINT`).
+    CR/LF excluded, plus the bytes of overlong lines) and ``nul_after_dollar`` (``MALFORMED``
+    lines that were a ``$`` then a NUL byte: every line of UTF-16 text, :data:`UTF16_HINT`).
     """
 
     __slots__ = ("_buf", "_counts", "_last_rejected", "_max", "_state")
@@ -732,7 +732,7 @@ class NmeaReceiver:
         self._counts.update({f"rejected.{r.value}": 0 for r in RejectReason})
         self._counts["lines"] = 0
         self._counts["bytes_discarded"] = 0
-        self._counts["utf16_lines"] = 0
+        self._counts["nul_after_dollar"] = 0
         self._last_rejected: Rejected | None = None
 
     @property
@@ -795,7 +795,7 @@ class NmeaReceiver:
                     # "$" then NUL is how UTF-16 text ("$\0G\0", "\0$\0G") frames: say so
                     utf16 = stop == 0 and len(buf) == 1
                     if utf16:
-                        self._counts["utf16_lines"] += 1
+                        self._counts["nul_after_dollar"] += 1
                     self._emit(events, terminated=False, received_at=received_at, utf16=utf16)
                     self._state = _HUNT
                     pos = end
