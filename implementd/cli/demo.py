@@ -2,8 +2,10 @@
 
 The daemon runs as under systemd (its real serial, CAN and control-socket code) and the
 simulated vehicle talks to it over a pseudo-terminal (NMEA) and python-can; the implement error
-is then compared with the offline simulator's on the same scenario. Exit 0 when the run ends at
-the path's end with a live error close to the offline one, 1 otherwise.
+is then compared with the offline simulator's on the same scenario, and both runs' telemetry and
+their figure (y_T against s, live and offline on one plot) are written under ``--out`` (checked
+before the run starts), the figure's file printed. Exit 0 when the run ends at the path's end
+with a live error close to the offline one, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -11,7 +13,14 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
+from pathlib import Path
+from typing import TYPE_CHECKING
+
 from implementd.cli.sim import LAW_NAMES, default_scenario_dir, pick_run
+
+if TYPE_CHECKING:
+    from implementd.sim.demo import DemoResult
+    from implementd.sim.scenario import Run
 
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -39,18 +48,43 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         default="dbc",
         help="the vehicle's CAN protocol: the DBC's ECU, or an ISOBUS tractor (ISO 11783-7)",
     )
+    demo.add_argument(
+        "--out",
+        default="out/demo",
+        help="directory for the run's telemetry and its figure (default out/demo)",
+    )
     demo.set_defaults(handler=run)
+
+
+def write_outputs(result: DemoResult, out: Path, run: Run) -> Path:
+    """The live and offline telemetry and their figure (y_T against s, both runs) in ``out``;
+    returns the figure."""
+    from implementd.formats.figures import write_report
+    from implementd.formats.telemetry import write_telemetry
+
+    live_file, offline_file = out / "live.csv", out / "offline.csv"
+    write_telemetry(
+        live_file,
+        result.live.rows,
+        {**result.offline.meta, "label": f"live {run.law.value} (daemon + simulator)"},
+    )
+    write_telemetry(
+        offline_file, result.offline.rows, {**result.offline.meta, "label": "offline simulator"}
+    )
+    figures = write_report([live_file, offline_file], out / "figures")
+    return figures[0]
 
 
 def run(args: argparse.Namespace) -> int:
     import asyncio
     import tempfile
-    from pathlib import Path
 
     from implementd.io.daemon import new_event_loop
+    from implementd.io.files import prepare_output_dir
     from implementd.sim.demo import run_demo, structlog_quiet
 
     structlog_quiet()
+    out = prepare_output_dir(args.out, what="demo's output directory")
     scenario, run = pick_run(args.scenario, args.law)
     if args.slip_compensation:
         run = replace(run, slip_compensation=True)
@@ -93,6 +127,9 @@ def run(args: argparse.Namespace) -> int:
         f"{result.live.setpoints_disabled} disabled, {result.live.setpoints_rejected} rejected"
     )
     print(f"  faults while engaged: {', '.join(result.faults_seen) or 'none'}")
+    figure = write_outputs(result, out, run)
+    print(f"  figure (y_T against s, live and offline): {figure}")
+    print(f"  telemetry: {out / 'live.csv'}, {out / 'offline.csv'}")
     ok = (
         result.engaged_after is not None
         and result.live.stop_reason == "path end"

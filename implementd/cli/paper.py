@@ -50,10 +50,11 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from implementd.formats.figures import write_report
+    from implementd.io.files import prepare_output_dir
     from implementd.sim.experiments import format_tables, reproduce
     from implementd.sim.offline import write_result
 
-    out = Path(args.out)
+    out = prepare_output_dir(args.out, what="paper's output directory")  # before minutes of runs
     reproduction = reproduce(
         Path(args.scenarios), progress=lambda text: print(f"  running {text}", file=sys.stderr)
     )
