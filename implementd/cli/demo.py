@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
-
 from pathlib import Path
 from typing import TYPE_CHECKING
 
