@@ -15,14 +15,14 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from test_cli import SCENARIO
 from test_control import World
-from test_ctl import LiveDaemon
+from test_ctl import LiveDaemon, sock_dir  # noqa: F401  (sock_dir: a fixture)
 
 from implementd.cli import EXIT_BROKEN_PIPE, main
 from implementd.cli.progress import progress
@@ -33,35 +33,6 @@ DBC = REPO / "dbc" / "implementd.dbc"
 RTK_LOG = REPO / "tests" / "data" / "captures" / "nmea" / "gpsd" / "nmea-rtk.log"
 HEADER_LINE = ",".join(TELEMETRY_HEADER)
 
-SCENARIO = """
-name = "errors-short"
-description = "20 m straight at 2 m/s"
-
-[path]
-spacing = 0.05
-smoothing_length = 0.0
-
-[[path.segments]]
-name = "L1"
-kind = "straight"
-length = 20.0
-
-[sensors]
-seed = 3
-
-[control]
-speed = 2.0
-
-[start]
-s = 3.0
-tool_offset = 0.3
-
-[[runs]]
-law = "backstepping"
-
-[[runs]]
-law = "classical"
-"""
 
 CONFIG = """\
 [gnss]
@@ -291,14 +262,7 @@ def test_report_warns_about_the_rows_it_leaves_out(
 
 
 @pytest.fixture
-def sock_dir() -> Iterator[Path]:
-    folder = Path(tempfile.mkdtemp(prefix="icle", dir="/tmp"))
-    yield folder
-    shutil.rmtree(folder, ignore_errors=True)
-
-
-@pytest.fixture
-def standby_daemon(tmp_path: Path, sock_dir: Path) -> Iterator[LiveDaemon]:
+def standby_daemon(tmp_path: Path, sock_dir: Path) -> Iterator[LiveDaemon]:  # noqa: F811  (the fixture)
     world = World(tmp_path)
     world.core.tick(0.0)  # nothing heard yet: standby, engage refused with many reasons
     live = LiveDaemon(world, sock_dir / "c.sock")
@@ -450,14 +414,34 @@ def test_an_empty_path_file_key_is_a_config_error_not_a_directory(
     )
 
 
+def test_an_empty_scenario_path_file_is_named_not_taken_for_its_directory(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    file = tmp_path / "empty-path.toml"
+    file.write_text('name = "x"\n[path]\nfile = ""\n[[runs]]\nlaw = "classical"\n', "utf-8")
+    code, stdout, err = run_main(["sim", str(file)], capsys)
+    assert (code, stdout) == (2, "")
+    assert one_error_line(err) == "implementd: error: path.file: is empty: name a path file"
+
+
+def path_check(
+    tmp_path: Path, name: str, text: str, keys: str, capsys: pytest.CaptureFixture[str]
+) -> tuple[Path, str]:
+    """check-config with ``text`` as its path file ``name`` (and more [path] ``keys``): the
+    file and the path check's line, which must have failed (exit 1)."""
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    code, checks, _ = check_config(tmp_path, f'[path]\nfile = "{path}"\n{keys}', capsys)
+    assert code == 1
+    return path, checks["path"]
+
+
 def test_a_semicolon_csv_gets_a_hint_on_its_data_rows(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = tmp_path / "semi.csv"
-    path.write_text("# datum: 48.0, 7.0, 0\nx,y\n0;0\n10;0\n", encoding="utf-8")
-    code, checks, _ = check_config(tmp_path, f'[path]\nfile = "{path}"', capsys)
-    assert code == 1
-    assert checks["path"] == (
+    text = "# datum: 48.0, 7.0, 0\nx,y\n0;0\n10;0\n"
+    path, check = path_check(tmp_path, "semi.csv", text, "", capsys)
+    assert check == (
         f"FAIL {path}: line 3: field 'x' is not a number: '0;0' (fields are separated by ';': "
         "path CSV files use ',')"
     )
@@ -466,44 +450,32 @@ def test_a_semicolon_csv_gets_a_hint_on_its_data_rows(
 def test_path_bounds_refuse_a_path_too_long_or_with_too_many_points(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = tmp_path / "long.csv"  # 312 points 1 km apart: 311 km
-    path.write_text(
-        "# datum: 48.0, 7.0, 0\nx,y\n" + "".join(f"{1000.0 * i},0\n" for i in range(312)),
-        encoding="utf-8",
-    )
+    # 312 points 1 km apart: 311 km
+    text = "# datum: 48.0, 7.0, 0\nx,y\n" + "".join(f"{1000.0 * i},0\n" for i in range(312))
     started = time.monotonic()
-    code, checks, _ = check_config(tmp_path, f'[path]\nfile = "{path}"\nspacing = 1.0', capsys)
-    assert code == 1
-    assert checks["path"] == (
+    path, check = path_check(tmp_path, "long.csv", text, "spacing = 1.0", capsys)
+    assert check == (
         f"FAIL {path}: 311.0 km long along its points, longer than the bound of 100 km "
         "(path.max_length)"
     )
     assert time.monotonic() - started < 30.0  # refused before the smoothing
-    code, checks, _ = check_config(
-        tmp_path, f'[path]\nfile = "{path}"\nmax_length = 1e6\nmax_points = 100', capsys
-    )
-    assert code == 1
-    assert checks["path"] == (
-        f"FAIL {path}: line 103: more than 100 points, the bound (path.max_points)"
-    )
+    _, check = path_check(tmp_path, "long.csv", text, "max_length = 1e6\nmax_points = 100", capsys)
+    assert check == (f"FAIL {path}: line 103: more than 100 points, the bound (path.max_points)")
 
 
 def test_an_ab_line_to_the_antipode_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = tmp_path / "far.toml"
-    path.write_text("[ab_line]\na = [48.0, 7.0]\nb = [-48.0, -173.0]\n", encoding="utf-8")
-    code, checks, _ = check_config(tmp_path, f'[path]\nfile = "{path}"', capsys)
-    assert code == 1
-    assert checks["path"].startswith(f"FAIL {path}: [ab_line] a to b: 20015.")
-    assert checks["path"].endswith(
+    text = "[ab_line]\na = [48.0, 7.0]\nb = [-48.0, -173.0]\n"
+    path, check = path_check(tmp_path, "far.toml", text, "", capsys)
+    assert check.startswith(f"FAIL {path}: [ab_line] a to b: 20015.")
+    assert check.endswith(
         " km long along its points, longer than the bound of 100 km (path.max_length)"
     )
     # within the length bound, a line that far is still not one on a local plane
-    path.write_text("[ab_line]\na = [48.0, 7.0]\nb = [0.0, 60.0]\n", encoding="utf-8")
-    code, checks, _ = check_config(tmp_path, f'[path]\nfile = "{path}"\nmax_length = 1e7', capsys)
-    assert code == 1
-    assert "too far apart for a field line" in checks["path"]
+    text = "[ab_line]\na = [48.0, 7.0]\nb = [0.0, 60.0]\n"
+    _, check = path_check(tmp_path, "far.toml", text, "max_length = 1e7", capsys)
+    assert "too far apart for a field line" in check
 
 
 def test_check_config_fails_a_state_file_below_a_regular_file(

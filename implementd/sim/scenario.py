@@ -297,6 +297,8 @@ def load_scenario(file: str | FilePath) -> Scenario:
     if "file" in path_table:
         if segment_tables:
             raise path_table.fail("file", "give either path.file or [[path.segments]], not both")
+        if not path_table.string("file").strip():
+            raise path_table.fail("file", "is empty: name a path file")
         path_file = origin.parent / path_table.string("file")
         path = load_path(path_file, spacing=spacing, smoothing_length=smoothing)
         segments: tuple[Segment, ...] = (Segment("path", 0.0, path.length, 0.0),)
