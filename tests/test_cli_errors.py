@@ -15,18 +15,21 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_cli import SCENARIO
-from test_control import World
-from test_ctl import LiveDaemon, sock_dir  # noqa: F401  (sock_dir: a fixture)
+from test_control import World, write_csv_path
+from test_ctl import LiveDaemon
 
 from implementd.cli import EXIT_BROKEN_PIPE, main
 from implementd.cli.progress import progress
 from implementd.formats.telemetry import TELEMETRY_HEADER, read_telemetry
+from implementd.io.files import load_path
 
 REPO = Path(__file__).resolve().parents[1]
 DBC = REPO / "dbc" / "implementd.dbc"
@@ -262,12 +265,27 @@ def test_report_warns_about_the_rows_it_leaves_out(
 
 
 @pytest.fixture
-def standby_daemon(tmp_path: Path, sock_dir: Path) -> Iterator[LiveDaemon]:  # noqa: F811  (the fixture)
+def serve() -> Iterator[Callable[[World], LiveDaemon]]:
+    """``serve(world)``: the world's control handler on a real socket (short path under /tmp,
+    Unix socket paths are short); every daemon stopped and its directory removed afterwards."""
+    started: list[tuple[LiveDaemon, Path]] = []
+
+    def start(world: World) -> LiveDaemon:
+        folder = Path(tempfile.mkdtemp(prefix="icle", dir="/tmp"))
+        started.append((LiveDaemon(world, folder / "c.sock"), folder))
+        return started[-1][0]
+
+    yield start
+    for live, folder in started:
+        live.stop()
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.fixture
+def standby_daemon(tmp_path: Path, serve: Callable[[World], LiveDaemon]) -> LiveDaemon:
     world = World(tmp_path)
     world.core.tick(0.0)  # nothing heard yet: standby, engage refused with many reasons
-    live = LiveDaemon(world, sock_dir / "c.sock")
-    yield live
-    live.stop()
+    return serve(world)
 
 
 @pytest.mark.parametrize(
@@ -295,6 +313,26 @@ def test_ctl_non_finite_numbers_are_usage_errors_before_anything_is_sent(
     assert (code, stdout) == (2, "")
     assert one_error_line(err).startswith(f"implementd ctl: {message}")
     assert standby_daemon.world.core.settings == before
+
+
+def test_ctl_path_reports_progress_while_the_daemon_loads(
+    tmp_path: Path,
+    serve: Callable[[World], LiveDaemon],
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    world = World(tmp_path, lateral=0.2).ready()
+    world.loader = lambda name: load_path(name, smoothing_length=0.0)
+    live = serve(world)
+    xs = np.linspace(0.0, 60.0, 121)
+    write_csv_path(tmp_path / "row.csv", xs, np.zeros_like(xs))
+    monkeypatch.setenv("IMPLEMENTD_PROGRESS_AFTER", "0")  # the load "takes a while"
+    code, stdout, err = run_main(
+        ["ctl", "--socket", str(live.path), "path", str(tmp_path / "row.csv")], capsys
+    )
+    assert code == 0, err
+    assert "path: row (60.0 m, max |c| 0.0000 1/m)" in stdout.splitlines()  # after the log lines
+    assert f"  the daemon is loading {tmp_path / 'row.csv'}: " in err
 
 
 def test_ctl_engage_refusal_lists_each_reason_once(

@@ -24,6 +24,7 @@ from implementd.protocol.nmea import (
     KNOT_MPS,
     SATELLITES_MAX,
     SPEED_MAX_MPS,
+    UTF16_HINT,
     FixQuality,
     GgaFix,
     HeadingReading,
@@ -856,3 +857,40 @@ def test_valid_sentences_survive_noise_and_any_chunking(
 def test_writers_reject_bad_values(call: Callable[[], object]) -> None:
     with pytest.raises(NmeaFormatError):
         call()
+
+
+# --------------------------------------------------------------------------------------------
+# UTF-16 text: each line is "$" then NUL; counted, never raised, the same however it is cut
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    headings=st.lists(st.floats(0.0, 359.99, allow_nan=False), min_size=1, max_size=8),
+    big_endian=st.booleans(),
+    data=st.data(),
+)
+def test_utf16_text_is_counted_line_by_line_however_it_is_cut(
+    headings: list[float], big_endian: bool, data: st.DataObject
+) -> None:
+    text = "".join(with_checksum(f"GPHDT,{h:.2f},T") for h in headings)
+    stream = text.encode("utf-16-be" if big_endian else "utf-16")
+    events, whole = feed_all(stream)
+    assert events == []
+    assert whole.stats["nul_after_dollar"] == len(headings)
+    assert whole.stats["rejected.MALFORMED"] == len(headings)
+    assert whole.last_rejected is not None
+    assert whole.last_rejected.detail == UTF16_HINT
+    cuts = sorted(data.draw(st.lists(st.integers(0, len(stream)), max_size=10)))
+    chunked = NmeaReceiver()
+    for start, end in zip([0, *cuts], [*cuts, len(stream)], strict=True):
+        assert chunked.feed(stream[start:end], 1.0) == []
+    assert chunked.flush(2.0) == []
+    assert chunked.stats == whole.stats
+
+
+def test_nul_after_dollar_counts_that_pattern_only() -> None:
+    sentence = with_checksum("GPHDT,274.07,T").encode()
+    for tail, count in ((b"", 0), (b"$GP\x00", 0), (b"\x00\x00", 0), (b"$\x00", 1)):
+        events, receiver = feed_all(sentence + tail)
+        assert len(events) == 1
+        assert receiver.stats["nul_after_dollar"] == count, tail

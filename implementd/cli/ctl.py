@@ -509,7 +509,13 @@ def run(args: argparse.Namespace, *, out: TextIO | None = None, err: TextIO | No
         with ControlClient(args.socket, timeout=timeout) as client:
             if getattr(args, "watch", False):
                 return _watch(client, args, stdout, stderr)
-            reply = client.request(request)
+            if command == "path":  # the reply comes once the daemon has loaded the file
+                from implementd.cli.progress import progress
+
+                with progress(f"the daemon is loading {request['file']}", stream=stderr):
+                    reply = client.request(request)
+            else:
+                reply = client.request(request)
     except CtlError as error:
         print(f"implementd ctl: {error}", file=stderr)
         return EXIT_UNAVAILABLE
