@@ -120,6 +120,23 @@ def test_sim_out_names_carry_ty_and_an_existing_file_is_not_overwritten(
     assert code == 0
 
 
+def test_sim_out_names_carry_a_seed_given_on_the_command_line(
+    scenario_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "tele.csv"
+    for seed in ("1", "2"):
+        code, _, err = run_main(
+            ["sim", str(scenario_file), "--seed", seed, "--out", str(out)], capsys
+        )
+        assert (code, err) == (0, "")
+    files = sorted(tmp_path.glob("tele-backstepping-*.csv"))
+    assert [f.name for f in files] == [
+        "tele-backstepping-ts-2.50-ty-0.50-seed1.csv",
+        "tele-backstepping-ts-2.50-ty-0.50-seed2.csv",
+    ]
+    assert [read_telemetry(f).meta["seed"] for f in files] == [1, 2]
+
+
 def test_sim_out_naming_a_directory_fails_before_the_run(
     scenario_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

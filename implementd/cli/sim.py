@@ -237,6 +237,8 @@ def _run_offline(args: argparse.Namespace) -> int:
         runs = [replace(run, slip_compensation=True) for run in runs]
     if args.speed is not None:
         runs = list(dict.fromkeys(replace(run, speed=args.speed) for run in runs))
+    if args.seed is not None:  # on the runs, not only the scenario: the file names carry it
+        runs = list(dict.fromkeys(replace(run, seed=args.seed) for run in runs))
     files = prepare_outputs(args.out, runs, force=args.force)
     print(f"scenario {scenario.name}: {scenario.description}")
     print(
