@@ -11,10 +11,12 @@ from pathlib import Path as FsPath
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from implementd.core.geodesy import Datum, enu_to_geodetic, geodetic_to_enu
 from implementd.errors import PathError
-from implementd.formats.paths import PathFormat, parse_path, path_format
+from implementd.formats.paths import PathBounds, PathFormat, parse_path, path_format
 from implementd.io.files import load_path, read_bounded
 
 DATA = FsPath(__file__).parent / "data" / "paths"
@@ -272,3 +274,37 @@ def test_missing_and_unreadable_files_say_why(tmp_path: FsPath) -> None:
             load_path(locked)
     finally:
         locked.chmod(0o644)
+
+
+# ---- bounds (path.max_points, path.max_length) ------------------------------------------------
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    steps=st.lists(st.floats(1.0, 50.0), min_size=2, max_size=12),
+    max_length=st.floats(10.0, 400.0),
+    max_points=st.integers(2, 14),
+)
+def test_bounds_refuse_exactly_the_paths_beyond_them(
+    steps: list[float], max_length: float, max_points: int
+) -> None:
+    xs = np.concatenate(([0.0], np.cumsum(steps)))  # a straight line, as given: length = sum
+    text = "x,y\n" + "".join(f"{float(x)!r},0\n" for x in xs)
+    bounds = PathBounds(max_points=max_points, max_length=max_length)
+    too_many, too_long = len(xs) > max_points, float(xs[-1]) > max_length
+    if too_many or too_long:
+        key = "path.max_points" if too_many else "path.max_length"  # points counted first
+        with pytest.raises(PathError, match=rf"\({key}\)$"):
+            parse_path(text, PathFormat.CSV, name="b", smoothing_length=0.0, bounds=bounds)
+    else:
+        path = parse_path(text, PathFormat.CSV, name="b", smoothing_length=0.0, bounds=bounds)
+        assert path.length == pytest.approx(xs[-1], rel=1e-9)
+
+
+def test_a_degree_of_latitude_is_111_2_km_for_the_length_bound() -> None:
+    # the mean-sphere great circle: 6371008.8 m * pi / 180 = 111195 m
+    text = "lat,lon\n48.0,7.0\n49.0,7.0\n"
+    with pytest.raises(PathError, match=r"^111\.2 km long along its points, longer than the "):
+        parse_path(text, PathFormat.CSV, name="d", bounds=PathBounds(max_length=111_000.0))
+    path = parse_path(text, PathFormat.CSV, name="d", bounds=PathBounds(max_length=111_300.0))
+    assert path.length == pytest.approx(111_195.0, rel=5e-3)  # the WGS84 local plane
