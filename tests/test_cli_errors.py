@@ -232,6 +232,8 @@ def test_report_output_that_is_a_file_or_below_one_is_one_line(
     for target, problem in (
         (data, f"{data}: cannot be the figure directory: it is a file, not a directory"),
         (data / "sub", f"{data / 'sub'}: cannot be the figure directory: {data} is a file"),
+        # sysfs makes no directory, not even for root: an unwritable place whoever runs this
+        (Path("/sys/implementd-figures"), "/sys/implementd-figures: cannot write the figure "),
     ):
         code, stdout, err = run_main(["report", str(data), "-o", str(target)], capsys)
         assert (code, stdout) == (2, "")
