@@ -171,6 +171,7 @@ def test_sim_out_naming_a_directory_fails_before_the_run(
         (["--duration", "-5"], "--duration applies to --live only"),
         (["--live", "--duration", "-5"], "--duration must be > 0 s, got -5.0"),
         (["--ts", "inf"], "--ts must be a finite number, got inf"),
+        (["--law", "optimal", "--speed", "1"], "--speed does not apply to --law optimal"),
     ],
 )
 def test_sim_options_are_checked_not_ignored(

@@ -109,6 +109,8 @@ def check_arguments(args: argparse.Namespace) -> None:
             )
         if not (math.isfinite(args.duration) and args.duration > 0.0):
             raise UsageError(f"--duration must be > 0 s, got {args.duration}")
+    if args.law == "optimal" and args.speed is not None:
+        raise UsageError("--speed does not apply to --law optimal (the scenario's speeds)")
     for option, value in (("--ts", args.ts), ("--ty", args.ty)):
         if value is not None and not math.isfinite(value):
             raise UsageError(f"{option} must be a finite number, got {value}")
