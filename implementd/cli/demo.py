@@ -60,16 +60,21 @@ def write_outputs(result: DemoResult, out: Path, run: Run) -> Path:
     returns the figure."""
     from implementd.formats.figures import write_report
     from implementd.formats.telemetry import write_telemetry
+    from implementd.sim.offline import write_result
 
     live_file, offline_file = out / "live.csv", out / "offline.csv"
     write_telemetry(
         live_file,
         result.live.rows,
-        {**result.offline.meta, "label": f"live {run.law.value} (daemon + simulator)"},
+        {
+            "label": f"live {run.law.value} (daemon + simulator)",
+            "law": run.law.value,
+            "ts": run.implement.ts,
+            "ty": run.implement.ty,
+        },
     )
-    write_telemetry(
-        offline_file, result.offline.rows, {**result.offline.meta, "label": "offline simulator"}
-    )
+    offline = replace(result.offline, meta={**result.offline.meta, "label": "offline simulator"})
+    write_result(offline_file, offline)  # with its law columns: implementd audit reads it
     figures = write_report([live_file, offline_file], out / "figures")
     return figures[0]
 
