@@ -4,10 +4,10 @@ Theory of operation
 -------------------
 One event loop runs everything: the GNSS serial reader (``add_reader``, no thread), python-can's
 Notifier delivering frames on the loop, and the fixed-rate control loop. The control loop uses
-deadline scheduling on the loop's monotonic clock: tick k is due at t0 + k T; each tick sleeps
-until its deadline, and a tick that starts more than one period late skips the deadlines it
-missed (counted as overruns) instead of running a burst to catch up, so lateness never
-accumulates into drift. Each tick is ``core.tick(now)`` (estimator -> controller ->
+deadline scheduling on the loop's monotonic clock: tick k is due at t0 + k T and runs as a
+timer callback at its deadline (``loop.call_at``); a tick that starts more than one period late
+skips the deadlines it missed (counted as overruns) instead of running a burst to catch up, so
+lateness never accumulates into drift. Each tick is ``core.tick(now)`` (estimator -> controller ->
 supervisor -> frames) and one non-blocking ``send`` per frame of the snapshot (STEER_CMD, and
 CTRL_STATUS at ``can.status_rate``); nothing on that path blocks. The daemon only moves bytes
 and frames: serial chunks and CAN frames go into the connection as they arrive, send outcomes
@@ -422,45 +422,69 @@ class Daemon:
         self.log.info("daemon_stopped", **self.stats.summary())
 
     async def _control_loop(self) -> None:
+        """Ticks on the deadlines t0 + k T until cancelled; ends with the error a tick raised.
+
+        Each tick is a timer callback (``loop.call_at``) rather than an ``await
+        asyncio.sleep``: same deadlines, but one pass of the event loop per tick and no Future
+        or Task step (docs/performance.md, "daemon CPU").
+        """
         loop = asyncio.get_running_loop()
+        failed: asyncio.Future[None] = loop.create_future()
         period = 1.0 / self.config.control.rate
         tick = self.core.tick
         send = self.can.send
         clock = self.clock
+        stats = self.stats
+        callbacks = self._tick_callbacks
         start = loop.time()
-        index = 0
-        while True:
-            index += 1
+        index = 1
+        handle: asyncio.TimerHandle | None = None
+
+        def step() -> None:
+            nonlocal index, handle
             deadline = start + index * period
-            delay = deadline - loop.time()
-            if delay > 0.0:
-                await asyncio.sleep(delay)
             began = loop.time()
             lateness = began - deadline
             if lateness > period:
                 skipped = math.floor(lateness / period)
-                self.stats.overruns += skipped
+                stats.overruns += skipped
                 index += skipped
-            snapshot = tick(clock())
-            for frame in snapshot.frames:
-                send(frame)
-            self.stats.record(max(0.0, lateness), loop.time() - deadline)
-            for transition in snapshot.transitions:
-                log = self.log.warning if transition.to_mode is Mode.FAULT else self.log.info
-                log(
-                    "mode_transition",
-                    from_mode=transition.from_mode.value,
-                    to_mode=transition.to_mode.value,
-                    trigger=transition.event.value,
-                    reason=transition.reason,
-                    faults=sorted(fault.value for fault in transition.faults),
-                )
-            if snapshot.transitions:
-                self.notifier.status(self._status_text())
-            # After the tick and its send: a ping means a whole tick ran.
-            self.notifier.watchdog_tick(began)
-            for callback in self._tick_callbacks:
-                callback(snapshot)
+            try:
+                snapshot = tick(clock())
+                for frame in snapshot.frames:
+                    send(frame)
+                stats.record(max(0.0, lateness), loop.time() - deadline)
+                if snapshot.transitions:
+                    self._log_transitions(snapshot)
+                # After the tick and its send: a ping means a whole tick ran.
+                self.notifier.watchdog_tick(began)
+                for callback in callbacks:
+                    callback(snapshot)
+            except Exception as err:
+                if not failed.done():
+                    failed.set_exception(err)
+                return
+            index += 1
+            handle = loop.call_at(start + index * period, step)
+
+        handle = loop.call_at(start + period, step)
+        try:
+            await failed
+        finally:
+            handle.cancel()
+
+    def _log_transitions(self, snapshot: Snapshot) -> None:
+        for transition in snapshot.transitions:
+            log = self.log.warning if transition.to_mode is Mode.FAULT else self.log.info
+            log(
+                "mode_transition",
+                from_mode=transition.from_mode.value,
+                to_mode=transition.to_mode.value,
+                trigger=transition.event.value,
+                reason=transition.reason,
+                faults=sorted(fault.value for fault in transition.faults),
+            )
+        self.notifier.status(self._status_text())
 
     async def _can_recovery_loop(self) -> None:
         """Reopen a failed CAN link (interface down, dead receive thread) with backoff.
