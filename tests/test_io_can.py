@@ -667,6 +667,52 @@ def test_watchdog_fires_when_frames_stop_and_clears_when_they_resume(protocol: C
     run(body)
 
 
+def test_a_deferred_link_stamps_frames_on_receipt_and_hands_them_over_when_asked(
+    protocol: CanProtocol,
+) -> None:
+    """The daemon's link: frames from the reader thread wait for deliver_pending() (each tick),
+    keep the time they were received, and still reach the loop on their own by the batch."""
+    channel = channel_name()
+    clock = FakeClock(5.0)
+    readings: list[Reading] = []
+
+    def wire_deferred() -> CanLink:
+        sink = Sink(protocol, readings.append)
+        return CanLink(virtual(channel), sink.on_frame, clock=clock, deferred=True)
+
+    async def body() -> None:
+        link = wire_deferred()
+        await link.start()
+        vehicle = Vehicle(protocol, peer_bus(channel))
+        try:
+            vehicle.send_angle(0.25)
+            await wait_until(lambda: link.pending == 1, 2.0, "the frame received")
+            await asyncio.sleep(0.05)  # the loop runs: nothing hands the frame over
+            assert readings == []
+            clock.now = 6.0
+            link.deliver_pending()
+            assert link.pending == 0
+            assert len(readings) == 1
+            assert isinstance(readings[0], SteeringReading)
+            assert readings[0].received_at == 5.0  # when it was received, not delivered
+            # A full batch wakes the loop without a tick.
+            for _ in range(16):
+                vehicle.send_angle(0.1)
+            await wait_until(lambda: len(readings) == 17, 2.0, "a full batch delivered")
+            # The watchdog hands pending frames over before judging the link.
+            clock.now = 7.0
+            vehicle.send_angle(0.2)
+            await wait_until(lambda: link.pending == 1, 2.0, "the frame received")
+            assert link.watchdog(7.1) is False
+            assert len(readings) == 18
+        finally:
+            vehicle.bus.shutdown()
+            await link.close()
+        assert link.pending == 0
+
+    run(body)
+
+
 # ----------------------------------------------------------------------------------------------
 # Flood and timings
 # ----------------------------------------------------------------------------------------------

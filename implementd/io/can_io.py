@@ -30,7 +30,11 @@ blocks that loop for long:
   listener runs on the loop: each frame is stamped with ``clock()`` when the loop handles it
   (monotonic seconds; never the frame's own timestamp, which is wall-clock or absent) and
   handed to ``on_frame`` synchronously, in bus order, error frames included (the connection
-  counts rejections; the daemon logs their summary).
+  counts rejections; the daemon logs their summary). A ``deferred`` link (the daemon's) stamps
+  each frame in the reader thread as it is received and hands the pending frames over when
+  :meth:`CanLink.deliver_pending` is called (by every control tick and GNSS chunk, and the
+  watchdog), or once 16 are pending: the loop does not wake for each burst of vehicle frames
+  only to store readings that nothing reads before the next tick.
 * **Receive failure**: python-can's thread calls ``listener.on_error(exc)`` and dies; for the
   descriptor path a subclass of the Notifier routes a ``recv`` exception (``OSError`` /
   ``CanOperationError`` when the interface goes down) to ``on_error`` the same way instead of
@@ -236,21 +240,30 @@ class _BatchingListener(_Listener):
     wakes the loop once per batch (``call_soon_threadsafe`` of :meth:`drain`) instead of once
     per frame; :meth:`drain` hands the batch to the link on the loop, in order. A receive error
     is handed to the loop the same way and then re-raised, which ends the thread (as
-    python-can's own loop hand-over does)."""
+    python-can's own loop hand-over does).
 
-    def __init__(self, link: CanLink, loop: asyncio.AbstractEventLoop) -> None:
+    ``deferred``: each frame is stamped with the link's clock here, on receipt, and waits for
+    :meth:`deliver` (the daemon's tick calls it through :meth:`CanLink.deliver_pending`); the
+    loop is woken only once ``_BATCH`` frames are pending. The stamp is the receive time either
+    way, so deferring changes no freshness judgement, only which loop pass does the work."""
+
+    def __init__(
+        self, link: CanLink, loop: asyncio.AbstractEventLoop, *, deferred: bool = False
+    ) -> None:
         super().__init__(link)
         self.loop = loop
-        self.queue: deque[can.Message] = deque()
+        self.deferred = deferred
+        self.queue: deque[tuple[can.Message, float | None]] = deque()
         self.lock = threading.Lock()
         self.scheduled = False
 
     def on_message_received(self, msg: can.Message) -> None:
         if not self.active:
             return
+        stamp = self.link._clock() if self.deferred else None
         with self.lock:
-            self.queue.append(msg)
-            if self.scheduled:
+            self.queue.append((msg, stamp))
+            if self.scheduled or (self.deferred and len(self.queue) < _BATCH):
                 return
             self.scheduled = True
         with contextlib.suppress(RuntimeError):  # the loop is closed: nothing to deliver to
@@ -265,10 +278,22 @@ class _BatchingListener(_Listener):
             self.scheduled = more
         if more:
             self.loop.call_soon(self.drain)
-        for msg in batch:
+        self._hand_over(batch)
+
+    def deliver(self) -> None:
+        """Everything pending, now, in order (on the loop)."""
+        with self.lock:
+            if not self.queue:
+                return
+            batch = list(self.queue)
+            self.queue.clear()
+        self._hand_over(batch)
+
+    def _hand_over(self, batch: list[tuple[can.Message, float | None]]) -> None:
+        for msg, stamp in batch:
             if not self.active:  # closed meanwhile: the rest is dropped
                 return
-            self.link._on_frame(msg)
+            self.link._on_frame(msg, stamp)
 
     def on_error(self, exc: Exception) -> None:
         if self.active:
@@ -298,8 +323,10 @@ class CanLink:
         on_send_result: Callable[[bool, str | None, float], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
         logger: FilteringBoundLogger | None = None,
+        deferred: bool = False,
     ) -> None:
         self._settings = settings
+        self._deferred = deferred
         self._filters = tuple(filters)
         self._on_frame_cb = on_frame
         self._on_send_result = on_send_result
@@ -368,8 +395,25 @@ class CanLink:
             last_error=self._last_error,
         )
 
+    @property
+    def pending(self) -> int:
+        """Frames a ``deferred`` link has received and not handed over yet."""
+        listener = self._listener
+        return len(listener.queue) if isinstance(listener, _BatchingListener) else 0
+
+    def deliver_pending(self) -> None:
+        """Hand the frames a ``deferred`` link's reader thread has queued to ``on_frame`` now.
+
+        On the loop. A no-op for a link that is not deferred or reads a descriptor (there the
+        frames are handed over as they are read).
+        """
+        listener = self._listener
+        if isinstance(listener, _BatchingListener) and listener.deferred:
+            listener.deliver()
+
     def watchdog(self, now: float) -> bool:
         """True if the inputs must be treated as stale (see the module doc). Call every tick."""
+        self.deliver_pending()
         stale = self._inputs_stale(now)
         if stale != self._stale_reported:
             self._stale_reported = stale
@@ -492,7 +536,7 @@ class CanLink:
             threaded = not _has_fileno(bus)
             if threaded:
                 # No descriptor: python-can's thread reads; frames reach the loop in batches.
-                listener: _Listener = _BatchingListener(self, loop)
+                listener: _Listener = _BatchingListener(self, loop, deferred=self._deferred)
                 notifier = _Notifier(bus, [listener], timeout=_NOTIFIER_POLL)
             else:
                 listener = _Listener(self)
@@ -598,8 +642,8 @@ class CanLink:
 
     # -- receive (on the loop) ---------------------------------------------------------------
 
-    def _on_frame(self, msg: can.Message) -> None:
-        now = self._clock()
+    def _on_frame(self, msg: can.Message, stamp: float | None = None) -> None:
+        now = self._clock() if stamp is None else stamp
         self._last_frame_at = now
         self._frames_received += 1
         try:

@@ -10,8 +10,10 @@ skips the deadlines it missed (counted as overruns) instead of running a burst t
 lateness never accumulates into drift. Each tick is ``core.tick(now)`` (estimator -> controller ->
 supervisor -> frames) and one non-blocking ``send`` per frame of the snapshot (STEER_CMD, and
 CTRL_STATUS at ``can.status_rate``); nothing on that path blocks. The daemon only moves bytes
-and frames: serial chunks and CAN frames go into the connection as they arrive, send outcomes
-are reported back to it.
+and frames: serial chunks go into the connection as they arrive, CAN frames as they are read
+(a bus with a descriptor) or, from python-can's reader thread, stamped on receipt and handed over
+at the start of the next tick or GNSS chunk (``CanLink`` with ``deferred``); send outcomes are
+reported back to it.
 
 Mode transitions are logged with their reasons as they happen; a summary (rates, lateness,
 rejections, deviations) at ``logging.summary_interval``; rejected CAN frames, per reason, at
@@ -190,7 +192,7 @@ class Daemon:
         )
         self.gnss = GnssSerialSource(
             SerialSettings(port=config.gnss.port, baudrate=config.gnss.baudrate),
-            self.core.on_gnss_bytes,
+            self._on_gnss_bytes,
             self.core.on_gnss_lost,
             clock=clock,
         )
@@ -205,6 +207,9 @@ class Daemon:
             filters=self.vehicle.receive_filters(),
             on_send_result=self.core.on_send_result,
             clock=clock,
+            # Frames from a reader thread wait for the next tick (or GNSS chunk), stamped on
+            # receipt: no loop wake-up per burst of vehicle frames (docs/performance.md).
+            deferred=True,
         )
         self.stats = LoopStats()
         self._stop = asyncio.Event()
@@ -389,6 +394,12 @@ class Daemon:
 
     # -- internals ------------------------------------------------------------------------------
 
+    def _on_gnss_bytes(self, data: bytes, at: float) -> None:
+        # The CAN frames received before these bytes go in first: the fix is predicted with
+        # the steering angle and speed they carry.
+        self.can.deliver_pending()
+        self.core.on_gnss_bytes(data, at)
+
     def _status_text(self) -> str:
         return (
             f"mode={self.core.mode.value} law={self.core.settings.law.value} "
@@ -436,6 +447,7 @@ class Daemon:
         clock = self.clock
         stats = self.stats
         callbacks = self._tick_callbacks
+        deliver = self.can.deliver_pending
         start = loop.time()
         index = 1
         handle: asyncio.TimerHandle | None = None
@@ -450,6 +462,7 @@ class Daemon:
                 stats.overruns += skipped
                 index += skipped
             try:
+                deliver()  # frames a reader thread queued since the last tick
                 snapshot = tick(clock())
                 for frame in snapshot.frames:
                     send(frame)
