@@ -601,6 +601,8 @@ class Connection:
         if estimate is not None:
             pose = estimate.pose
             x, y, yaw, est_speed, age = pose.x, pose.y, pose.yaw, estimate.speed, estimate.age
+        sliding_state = slip.state.value  # an enum's .value is a property: read it once
+        idle = sliding_state == "idle"
         snapshot = Snapshot(
             at=decision.at,
             frames=frames,
@@ -640,9 +642,9 @@ class Connection:
             epochs=estimator.epochs_paired,
             can_rejected=sum(vehicle.rejections.values()) + health.error_frames,
             sends_failed=health.sends_failed,
-            beta_rear=slip.beta_rear if slip.state.value != "idle" else None,
-            beta_front=slip.beta_front if slip.state.value != "idle" else None,
-            sliding_state=slip.state.value,
+            beta_rear=None if idle else slip.beta_rear,
+            beta_front=None if idle else slip.beta_front,
+            sliding_state=sliding_state,
             compensation=(result.compensation.value if result is not None else "off"),
             settings=settings,
             law_tick=result,
