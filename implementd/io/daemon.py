@@ -4,14 +4,16 @@ Theory of operation
 -------------------
 One event loop runs everything: the GNSS serial reader (``add_reader``, no thread), python-can's
 Notifier delivering frames on the loop, and the fixed-rate control loop. The control loop uses
-deadline scheduling on the loop's monotonic clock: tick k is due at t0 + k T; each tick sleeps
-until its deadline, and a tick that starts more than one period late skips the deadlines it
-missed (counted as overruns) instead of running a burst to catch up, so lateness never
-accumulates into drift. Each tick is ``core.tick(now)`` (estimator -> controller ->
+deadline scheduling on the loop's monotonic clock: tick k is due at t0 + k T and runs as a
+timer callback at its deadline (``loop.call_at``); a tick that starts more than one period late
+skips the deadlines it missed (counted as overruns) instead of running a burst to catch up, so
+lateness never accumulates into drift. Each tick is ``core.tick(now)`` (estimator -> controller ->
 supervisor -> frames) and one non-blocking ``send`` per frame of the snapshot (STEER_CMD, and
 CTRL_STATUS at ``can.status_rate``); nothing on that path blocks. The daemon only moves bytes
-and frames: serial chunks and CAN frames go into the connection as they arrive, send outcomes
-are reported back to it.
+and frames: serial chunks go into the connection as they arrive, CAN frames as they are read
+(a bus with a descriptor) or, from python-can's reader thread, stamped on receipt and handed over
+at the start of the next tick or GNSS chunk (``CanLink`` with ``deferred``); send outcomes are
+reported back to it.
 
 Mode transitions are logged with their reasons as they happen; a summary (rates, lateness,
 rejections, deviations) at ``logging.summary_interval``; rejected CAN frames, per reason, at
@@ -190,7 +192,7 @@ class Daemon:
         )
         self.gnss = GnssSerialSource(
             SerialSettings(port=config.gnss.port, baudrate=config.gnss.baudrate),
-            self.core.on_gnss_bytes,
+            self._on_gnss_bytes,
             self.core.on_gnss_lost,
             clock=clock,
         )
@@ -205,6 +207,9 @@ class Daemon:
             filters=self.vehicle.receive_filters(),
             on_send_result=self.core.on_send_result,
             clock=clock,
+            # Frames from a reader thread wait for the next tick (or GNSS chunk), stamped on
+            # receipt: no loop wake-up per burst of vehicle frames (docs/performance.md).
+            deferred=True,
         )
         self.stats = LoopStats()
         self._stop = asyncio.Event()
@@ -389,6 +394,12 @@ class Daemon:
 
     # -- internals ------------------------------------------------------------------------------
 
+    def _on_gnss_bytes(self, data: bytes, at: float) -> None:
+        # The CAN frames received before these bytes go in first: the fix is predicted with
+        # the steering angle and speed they carry.
+        self.can.deliver_pending()
+        self.core.on_gnss_bytes(data, at)
+
     def _status_text(self) -> str:
         return (
             f"mode={self.core.mode.value} law={self.core.settings.law.value} "
@@ -422,45 +433,71 @@ class Daemon:
         self.log.info("daemon_stopped", **self.stats.summary())
 
     async def _control_loop(self) -> None:
+        """Ticks on the deadlines t0 + k T until cancelled; ends with the error a tick raised.
+
+        Each tick is a timer callback (``loop.call_at``) rather than an ``await
+        asyncio.sleep``: same deadlines, but one pass of the event loop per tick and no Future
+        or Task step (docs/performance.md, "daemon CPU").
+        """
         loop = asyncio.get_running_loop()
+        failed: asyncio.Future[None] = loop.create_future()
         period = 1.0 / self.config.control.rate
         tick = self.core.tick
         send = self.can.send
         clock = self.clock
+        stats = self.stats
+        callbacks = self._tick_callbacks
+        deliver = self.can.deliver_pending
         start = loop.time()
-        index = 0
-        while True:
-            index += 1
+        index = 1
+        handle: asyncio.TimerHandle | None = None
+
+        def step() -> None:
+            nonlocal index, handle
             deadline = start + index * period
-            delay = deadline - loop.time()
-            if delay > 0.0:
-                await asyncio.sleep(delay)
             began = loop.time()
             lateness = began - deadline
             if lateness > period:
                 skipped = math.floor(lateness / period)
-                self.stats.overruns += skipped
+                stats.overruns += skipped
                 index += skipped
-            snapshot = tick(clock())
-            for frame in snapshot.frames:
-                send(frame)
-            self.stats.record(max(0.0, lateness), loop.time() - deadline)
-            for transition in snapshot.transitions:
-                log = self.log.warning if transition.to_mode is Mode.FAULT else self.log.info
-                log(
-                    "mode_transition",
-                    from_mode=transition.from_mode.value,
-                    to_mode=transition.to_mode.value,
-                    trigger=transition.event.value,
-                    reason=transition.reason,
-                    faults=sorted(fault.value for fault in transition.faults),
-                )
-            if snapshot.transitions:
-                self.notifier.status(self._status_text())
-            # After the tick and its send: a ping means a whole tick ran.
-            self.notifier.watchdog_tick(began)
-            for callback in self._tick_callbacks:
-                callback(snapshot)
+            try:
+                deliver()  # frames a reader thread queued since the last tick
+                snapshot = tick(clock())
+                for frame in snapshot.frames:
+                    send(frame)
+                stats.record(max(0.0, lateness), loop.time() - deadline)
+                if snapshot.transitions:
+                    self._log_transitions(snapshot)
+                # After the tick and its send: a ping means a whole tick ran.
+                self.notifier.watchdog_tick(began)
+                for callback in callbacks:
+                    callback(snapshot)
+            except Exception as err:
+                if not failed.done():
+                    failed.set_exception(err)
+                return
+            index += 1
+            handle = loop.call_at(start + index * period, step)
+
+        handle = loop.call_at(start + period, step)
+        try:
+            await failed
+        finally:
+            handle.cancel()
+
+    def _log_transitions(self, snapshot: Snapshot) -> None:
+        for transition in snapshot.transitions:
+            log = self.log.warning if transition.to_mode is Mode.FAULT else self.log.info
+            log(
+                "mode_transition",
+                from_mode=transition.from_mode.value,
+                to_mode=transition.to_mode.value,
+                trigger=transition.event.value,
+                reason=transition.reason,
+                faults=sorted(fault.value for fault in transition.faults),
+            )
+        self.notifier.status(self._status_text())
 
     async def _can_recovery_loop(self) -> None:
         """Reopen a failed CAN link (interface down, dead receive thread) with backoff.
