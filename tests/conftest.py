@@ -165,29 +165,90 @@ def compact_scenario() -> Scenario:
 
 @dataclass(frozen=True, slots=True)
 class Pace:
-    """How a periodic loop kept time over ``[start, end]``, from the times of its ticks."""
+    """How a periodic loop kept time over ``[start, end]``, from the times of its ticks.
+
+    ``waited``: the seconds of the window lost to whole-process stalls, stretches without a
+    tick that the loop's thread spent runnable but waiting for a CPU
+    (:meth:`RunQueueClock.lost`); the rate is over the rest.
+    """
 
     start: float
     end: float
     ticks: int
     max_gap: float  # the longest stretch without a tick (window edges included), s
+    waited: float = 0.0
 
     @property
     def rate(self) -> float:
-        return self.ticks / (self.end - self.start)
+        return self.ticks / max(self.end - self.start - self.waited, 1e-9)
 
     @classmethod
-    def of(cls, times: Iterable[float], start: float, end: float) -> Pace:
+    def of(cls, times: Iterable[float], start: float, end: float, *, waited: float = 0.0) -> Pace:
         if not end > start:
             raise ValueError(f"empty window [{start}, {end}]")
+        if not 0.0 <= waited < 0.5 * (end - start):
+            # most of the window without a CPU: nothing in it says how the loop keeps time
+            raise AssertionError(
+                f"the machine kept the loop off the CPU for {waited:.2f} s of {end - start:.2f} s"
+            )
         inside = sorted(t for t in times if start <= t <= end)
         edges = [start, *inside, end]
-        return cls(start, end, len(inside), max(b - a for a, b in itertools.pairwise(edges)))
+        gap = max(b - a for a, b in itertools.pairwise(edges))
+        return cls(start, end, len(inside), gap, waited)
 
     def __str__(self) -> str:
+        wait = f", {self.waited:.2f} s of it stalled by the machine" if self.waited > 0.0 else ""
         return (
-            f"{self.ticks} ticks in {self.end - self.start:.2f} s ({self.rate:.1f} /s, "
+            f"{self.ticks} ticks in {self.end - self.start:.2f} s{wait} ({self.rate:.1f} /s, "
             f"longest gap {self.max_gap * 1e3:.0f} ms)"
+        )
+
+
+def run_queue_wait() -> float:
+    """Seconds the calling thread has spent runnable but waiting for a CPU since it started:
+    the kernel's schedstat run delay (/proc/thread-self/schedstat); 0.0 where there is none.
+
+    This is the machine's share of a loop's lateness: a whole-process stall (the hogs of
+    scripts/test-under-load, a throttled cgroup) shows here, while a loop starved by the code
+    under test does not (it runs, or sleeps on the GIL or in a system call: not runnable).
+    """
+    try:
+        with open("/proc/thread-self/schedstat", encoding="ascii") as handle:
+            return int(handle.read().split()[1]) * 1e-9
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+class RunQueueClock:
+    """Samples (wall time, :func:`run_queue_wait`) on one thread, e.g. at every tick of a loop,
+    and says how much of a stretch of wall time that thread spent waiting for a CPU."""
+
+    def __init__(self) -> None:
+        self.walls: list[float] = []
+        self.waits: list[float] = []
+
+    def sample(self, wall: float) -> None:
+        """Call on the thread being watched."""
+        self.walls.append(wall)
+        self.waits.append(run_queue_wait())
+
+    def waited(self, start: float, end: float) -> float:
+        """Run-queue wait over [start, end] (interpolated between samples), s."""
+        if len(self.walls) < 2 or not end > start:
+            return 0.0
+        at = np.interp([start, end], self.walls, self.waits)
+        return float(max(0.0, at[1] - at[0]))
+
+    def lost(self, times: Sequence[float], start: float, end: float, period: float) -> float:
+        """The time a periodic loop ticking at ``times`` lost to whole-process stalls in
+        [start, end]: the gaps between ticks of 3 periods or more during most of which its
+        thread was runnable but got no CPU, less one period each. Shorter delays are left as
+        they are: the loop catches up with them, and the undisturbed windows see them alike."""
+        inside = sorted(t for t in times if start <= t <= end)
+        return sum(
+            (b - a) - period
+            for a, b in itertools.pairwise([start, *inside, end])
+            if b - a >= 3.0 * period and self.waited(a, b) >= 0.5 * (b - a)
         )
 
 

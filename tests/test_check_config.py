@@ -209,6 +209,17 @@ def test_no_presets_directory_and_no_path_are_skipped(tmp_path: Path) -> None:
     assert line(report, "path").startswith("SKIP")
 
 
+def saved_state(version: int) -> dict[str, object]:
+    """A state file's document: law classical, the paper's rear weeder."""
+    return {
+        "format": "implementd-state",
+        "version": version,
+        "law": "classical",
+        "gains": {"k_y": 0.21, "k_theta": 0.63, "kp": 0.1323, "kd": 0.63},
+        "implement": {"name": "rear-weeder", "description": "", "ts": -2.5, "ty": -0.5},
+    }
+
+
 def test_saved_state_is_reported_with_its_h5(tmp_path: Path) -> None:
     path_file = write_path(tmp_path / "tight.csv", radius=2.0)
     state = tmp_path / "state.json"
@@ -255,6 +266,30 @@ def test_saved_state_is_reported_with_its_h5(tmp_path: Path) -> None:
     assert "k_y 1 with Ts -1.6 m: unstable, backstepping needs k_y < 0.62 /m" in saved
     state.write_text("{broken")
     assert "ignored at start" in line(check(file)[1], "state")
+
+
+def test_the_saved_path_is_checked_against_its_hash(tmp_path: Path) -> None:
+    import hashlib
+
+    saved_path = write_path(tmp_path / "row.csv", radius=50.0)
+    state = tmp_path / "state.json"
+    file = write_config(tmp_path, extra=f'[state]\nfile = "{state}"\n')
+    document = saved_state(version=2)
+    document["path"] = {
+        "file": str(saved_path),
+        "sha256": hashlib.sha256(saved_path.read_bytes()).hexdigest(),
+    }
+    state.write_text(json.dumps(document))
+    status, report = check(file)
+    assert status == 0
+    assert line(report, "state.path").startswith("OK")
+    assert "unchanged, reloaded at start" in line(report, "state.path")
+    saved_path.write_text(saved_path.read_text() + "\n# edited\n")
+    assert "changed since it was loaded" in line(check(file)[1], "state.path")
+    saved_path.unlink()
+    row = line(check(file)[1], "state.path")
+    assert row.startswith("WARN")
+    assert "will start without a path" in row
 
 
 def test_environment_surprises_are_warnings(tmp_path: Path) -> None:

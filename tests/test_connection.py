@@ -329,3 +329,96 @@ def test_a_frame_may_carry_several_readings(
     assert snap is not None
     assert snap.measured_angle == pytest.approx(0.1, abs=1e-4)
     assert Fault.ECU_OVERRIDE in snap.faults  # the readiness came with the angle
+
+
+# -- root causes apart from their symptoms (issue 10 item 9) --------------------------------
+
+
+def _status_reply(w: World, now: float) -> dict[str, object]:
+    from implementd.protocol.control import ControlHandler
+
+    reply = ControlHandler(w.core, {}, state_file=None).handle_line(b'{"cmd": "status"}', now)
+    assert isinstance(reply, bytes)
+    body = json.loads(reply)
+    assert body["ok"], body
+    return dict(body)
+
+
+def test_a_position_jump_is_the_root_of_the_missing_pose_and_its_symptoms(
+    world: Callable[..., World],
+) -> None:
+    """A GNSS position 5 m from dead reckoning every other epoch: the pose is dropped, so there
+    is no projection (off_path, tool_deviation); the root is position_jump, in the snapshot, the
+    transition reason, CTRL_STATUS and the status reply."""
+    w = world().engaged()
+    true_pose = w.pose
+    jumped = replace(true_pose, y=true_pose.y + 5.0)
+    seen: list[Snapshot] = []
+    status_codes: list[tuple[Fault | None, Fault | None]] = []
+    status_id = w.side.protocol.frame_id(MessageKind.CTRL_STATUS)
+    for k in range(60):  # GNSS at 10 Hz, ticks at 50 Hz: the pose alternates every epoch
+        w.pose = jumped if (k // 5) % 2 == 0 else true_pose
+        snap = w.step(1.2 + k * PERIOD)
+        if any(msg.arbitration_id == status_id for msg in snap.frames):
+            status = w.side.controller_status
+            assert status is not None
+            status_codes.append((FAULT_FROM_CODE.get(status.fault), snap.first_fault))
+        seen.append(snap)
+    assert w.core.counters().gnss["position_jumps"] >= 3
+    jumps = [s for s in seen if Fault.POSITION_JUMP in s.faults]
+    assert jumps
+    for snap in jumps:
+        assert snap.faults == {Fault.POSITION_JUMP, Fault.OFF_PATH, Fault.TOOL_DEVIATION}
+        assert snap.root_faults == {Fault.POSITION_JUMP}
+        assert snap.first_fault is Fault.POSITION_JUMP
+        assert not snap.enabled
+    # CTRL_STATUS carries the root, never the symptom
+    assert (Fault.POSITION_JUMP, Fault.POSITION_JUMP) in status_codes
+    assert all(code is first for code, first in status_codes)
+    assert Fault.OFF_PATH not in {code for code, _ in status_codes}
+    fault_entry = next(s for s in seen if s.mode is Mode.FAULT and s.transitions)
+    (transition,) = fault_entry.transitions
+    assert transition.roots == {Fault.POSITION_JUMP}
+    assert transition.reason.startswith("fault condition: position_jump (symptoms: off_path")
+
+
+def test_encoder_loss_is_the_root_and_the_lost_projection_its_symptom(
+    world: Callable[..., World],
+) -> None:
+    w = world().engaged()
+    w.side.set_silent(MessageKind.STEER_ANGLE_SENSOR, True)
+    ticks = w.run(1.2, 1.6)
+    last = ticks[-1]
+    assert {Fault.ENCODER_STALE, Fault.OFF_PATH, Fault.TOOL_DEVIATION} <= last.faults
+    assert last.root_faults == {Fault.ENCODER_STALE}
+    assert last.first_fault is Fault.ENCODER_STALE
+    reply = _status_reply(w, 1.6)
+    assert reply["root_faults"] == ["encoder_stale"]
+    faults = reply["faults"]
+    assert isinstance(faults, list)
+    entries = {str(f["name"]): f for f in faults}
+    assert entries["encoder_stale"]["root"] is True
+    assert entries["encoder_stale"]["symptom_of"] == []
+    assert entries["off_path"]["root"] is False
+    assert entries["off_path"]["symptom_of"] == ["encoder_stale"]
+    assert entries["tool_deviation"]["symptom_of"] == ["encoder_stale"]
+    reasons = [tr.reason for t in ticks for tr in t.transitions if tr.to_mode is Mode.FAULT]
+    assert reasons
+    assert "(symptoms: " in reasons[0]
+    assert reasons[0].startswith("fault condition: encoder_stale")
+
+
+def test_bus_off_is_the_root_of_the_silent_can_inputs(world: Callable[..., World]) -> None:
+    w = world().engaged()
+    error = can.Message(is_error_frame=True, arbitration_id=CAN_ERR_BUSOFF, dlc=8, data=bytes(8))
+    w.core.on_can_frame(error, 1.2)
+    for kind in (
+        MessageKind.STEER_ANGLE_SENSOR,
+        MessageKind.VEHICLE_SPEED,
+        MessageKind.ECU_STATUS,
+    ):
+        w.side.set_silent(kind, True)
+    last = w.run(1.2, 1.8)[-1]
+    assert {Fault.CAN_BUS_OFF, Fault.ENCODER_STALE, Fault.ECU_STALE} <= last.faults
+    assert last.root_faults == {Fault.CAN_BUS_OFF}
+    assert last.first_fault is Fault.CAN_BUS_OFF  # not encoder_stale, first in Fault order

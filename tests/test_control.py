@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -29,7 +30,7 @@ from implementd.formats.config import DaemonConfig, load_config
 from implementd.formats.presets import load_presets
 from implementd.io.dbc_file import load_protocol
 from implementd.io.effects import EffectRunner
-from implementd.io.files import load_path
+from implementd.io.files import load_path, load_path_and_digest
 from implementd.io.state_file import StateStore
 from implementd.protocol.can import (
     CanProtocol,
@@ -99,10 +100,16 @@ def curved_path(radius: float) -> Path:
 
 
 def answer(handler: ControlHandler, line: bytes, now: float, runner: EffectRunner) -> bytes:
-    """The reply to one line, carrying out its effect (if any) inline with the real runner."""
+    """The reply to one line, carrying out its effects (if any) inline with the real runner."""
     reply = handler.handle_line(line, now)
-    if isinstance(reply, Pending):
-        return handler.complete(reply, runner.execute(reply.effect), now)
+    while isinstance(reply, Pending):
+        reply = handler.complete(reply, runner.execute(reply.effect), now)
+    return reply
+
+
+def replied(reply: bytes | Pending) -> bytes:
+    """A reply that needs no further effect (no state file: nothing more to save)."""
+    assert isinstance(reply, bytes), reply
     return reply
 
 
@@ -139,7 +146,7 @@ class World:
         self.handler = ControlHandler(
             self.core, PRESETS, state_file=str(state_store.path) if state_store else None
         )
-        self.loader: Callable[[str], Path] = self.from_paths
+        self.loader: Callable[[str], Path | tuple[Path, str]] = self.from_paths
         self.runner = EffectRunner(
             load_path=lambda file: self.loader(file), state_store=state_store
         )
@@ -663,7 +670,7 @@ def test_a_path_request_is_an_effect_and_the_swap_waits_for_complete(tmp_path: F
     world.run(0.2)
     assert world.core.controller is before
     assert world.core.mode is Mode.READY
-    reply = json.loads(world.handler.complete(pending, PathLoaded(other), world.now))
+    reply = json.loads(replied(world.handler.complete(pending, PathLoaded(other), world.now)))
     assert reply["ok"]
     assert reply["id"] == 7
     assert reply["cmd"] == "path"
@@ -681,7 +688,9 @@ def test_a_second_path_load_while_one_runs_is_busy(tmp_path: FilePath) -> None:
     second = world.ask(cmd="path", file="/p/b")
     assert error_code(second) == "busy"
     assert "/p/a" in second["error"]["message"]
-    failed = json.loads(world.handler.complete(first, EffectFailed("/p/a: no such file"), 0.0))
+    failed = json.loads(
+        replied(world.handler.complete(first, EffectFailed("/p/a: no such file"), 0.0))
+    )
     assert error_code(failed) == "path_invalid"
     assert failed["error"]["message"] == "/p/a: no such file"
     assert world.ask(cmd="path", file="/p/b")["ok"]  # free again after the first completed
@@ -694,7 +703,9 @@ def test_engaging_during_a_load_keeps_the_old_path(tmp_path: FilePath) -> None:
     assert isinstance(pending, Pending)
     assert world.ask(cmd="engage")["ok"]
     world.run(0.2)
-    reply = json.loads(world.handler.complete(pending, PathLoaded(straight_path()), world.now))
+    reply = json.loads(
+        replied(world.handler.complete(pending, PathLoaded(straight_path()), world.now))
+    )
     assert error_code(reply) == "not_while_engaged"
     assert "old path stays" in reply["error"]["message"]
     assert world.core.controller is before
@@ -709,7 +720,7 @@ def test_h5_is_checked_against_the_geometry_at_completion(tmp_path: FilePath) ->
     assert isinstance(pending, Pending)
     # fine on the straight loaded now (sideways: Ts = -6 m would make backstepping unstable)
     assert world.ask(cmd="geometry", ts=0.0, ty=-6.0)["ok"]
-    reply = json.loads(world.handler.complete(pending, PathLoaded(curved_path(4.0)), 0.0))
+    reply = json.loads(replied(world.handler.complete(pending, PathLoaded(curved_path(4.0)), 0.0)))
     assert error_code(reply) == "h5_violated"
     assert world.core.controller is before
 
@@ -725,14 +736,14 @@ def test_a_change_is_installed_at_once_and_persisted_by_its_effect(tmp_path: Fil
     assert pending.effect.state.gains == installed.gains
     assert pending.effect.state.implement == installed.implement
     assert not store.path.exists()  # nothing written on the loop
-    reply = json.loads(world.handler.complete(pending, StateSaved(), 0.0))
+    reply = json.loads(replied(world.handler.complete(pending, StateSaved(), 0.0)))
     assert reply["ok"]
     assert reply["id"] == 3
     assert reply["persisted"] is True
     assert reply["gains"]["new"]["k_y"] == 0.25
     failed = world.handler.handle_line(line(cmd="law", law="classical"), world.now)
     assert isinstance(failed, Pending)
-    reply = json.loads(world.handler.complete(failed, EffectFailed("disk full"), 0.0))
+    reply = json.loads(replied(world.handler.complete(failed, EffectFailed("disk full"), 0.0)))
     assert reply["ok"]
     assert reply["persisted"] is False
     assert "disk full" in reply["warning"]
@@ -1118,3 +1129,86 @@ def test_a_tight_path_loads_for_a_law_without_h5(tmp_path: FilePath) -> None:
     assert reply["ok"], reply
     assert reply["path"]["h5"]["holds"] is False
     assert reply["path"]["h5_ok"] is True
+
+
+# -- the loaded path survives a restart (issue 10 item 9) -----------------------------------
+
+
+def _saved_path_world(tmp_path: FilePath) -> tuple[World, FilePath, StateStore]:
+    """A world that loaded a real path file over the socket with a state file."""
+    file = tmp_path / "row.csv"
+    xs = np.linspace(0.0, 80.0, 161)
+    write_csv_path(file, xs, np.full_like(xs, 2.0))
+    store = StateStore(tmp_path / "state.json")
+    world = World(tmp_path, state_store=store)
+    world.loader = lambda name: load_path_and_digest(name, smoothing_length=0.0)
+    reply = world.ask(cmd="path", file=str(file))
+    assert reply["ok"], reply
+    assert reply["persisted"] is True
+    return world, file, store
+
+
+def _restarted(tmp_path: FilePath) -> tuple[World, RestoreOutcome]:
+    """A restart: a fresh core from the configuration (its own path), then restore(); the
+    daemon then runs the reload effect off the loop and hands its outcome back."""
+    fresh = World(tmp_path, state_store=StateStore(tmp_path / "state.json"))
+    fresh.loader = lambda name: load_path_and_digest(name, smoothing_length=0.0)
+    assert fresh.core.controller is not None  # the configured path, before restore()
+    outcome = fresh.restore()
+    assert outcome.applied, outcome.message
+    assert outcome.reload is not None
+    assert fresh.core.controller is None  # never the configured path in the saved one's place
+    assert fresh.ask(cmd="path", file="/p/x")["error"]["code"] == "busy"
+    return fresh, fresh.handler.restore_path(fresh.runner.execute(outcome.reload))
+
+
+def test_the_loaded_path_is_saved_with_its_hash_and_restored(tmp_path: FilePath) -> None:
+    world, file, store = _saved_path_world(tmp_path)
+    saved = store.load()
+    assert saved is not None
+    assert saved.path is not None
+    assert saved.path.file == str(file)
+    assert saved.path.sha256 == hashlib.sha256(file.read_bytes()).hexdigest()
+    assert world.ask(cmd="status")["state"]["path_file"] == str(file)
+    # a later change keeps the path in the state file
+    assert world.ask(cmd="law", law="classical")["persisted"] is True
+    saved = store.load()
+    assert saved is not None
+    assert saved.path is not None
+    assert saved.path.file == str(file)
+    fresh, result = _restarted(tmp_path)
+    assert result.applied, result.message
+    assert "restored path row" in result.message
+    assert fresh.core.controller is not None
+    assert fresh.core.controller.path.name == "row"
+    assert fresh.core.controller.path.length == pytest.approx(80.0, abs=1e-6)
+    assert fresh.handler.loading is None
+    fresh.run(1.0)
+    assert "no_path" not in fresh.ask(cmd="status")["root_faults"]
+
+
+def test_a_changed_path_file_is_not_restored_and_no_path_stays(tmp_path: FilePath) -> None:
+    _, file, _ = _saved_path_world(tmp_path)
+    xs = np.linspace(0.0, 80.0, 161)
+    write_csv_path(file, xs, np.full_like(xs, 2.5))  # same name, the row moved by 0.5 m
+    fresh, result = _restarted(tmp_path)
+    assert not result.applied
+    assert "changed since it was loaded" in result.message
+    assert str(file) in result.message
+    assert "\n" not in result.message
+    assert fresh.core.controller is None
+    fresh.run(0.5)
+    status = fresh.ask(cmd="status")
+    assert "no_path" in status["root_faults"]
+    assert not fresh.ask(cmd="engage")["ok"]
+    assert fresh.handler.loading is None
+
+
+def test_a_vanished_path_file_is_not_restored_and_no_path_stays(tmp_path: FilePath) -> None:
+    _, file, _ = _saved_path_world(tmp_path)
+    file.unlink()
+    fresh, result = _restarted(tmp_path)
+    assert not result.applied
+    assert f"path {file} not restored" in result.message
+    assert "No such file" in result.message
+    assert fresh.core.controller is None

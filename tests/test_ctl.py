@@ -319,3 +319,24 @@ def test_no_reply_times_out_with_2(sock_dir: Path) -> None:
         listener.close()
     assert code == 2
     assert "no reply" in err
+
+
+def test_status_text_says_which_faults_are_symptoms_of_which_root() -> None:
+    from implementd.cli.ctl import format_status
+
+    reply = {
+        "mode": "fault",
+        "faults": [
+            {"name": "encoder_stale", "description": "d1", "root": True, "symptom_of": []},
+            {
+                "name": "off_path",
+                "description": "d2",
+                "root": False,
+                "symptom_of": ["encoder_stale"],
+            },
+        ],
+        "root_faults": ["encoder_stale"],
+    }
+    lines = format_status(reply, compact=True).splitlines()
+    assert "  - encoder_stale: d1" in lines
+    assert "  - off_path: d2 (symptom of encoder_stale)" in lines

@@ -308,3 +308,46 @@ def test_a_degree_of_latitude_is_111_2_km_for_the_length_bound() -> None:
         parse_path(text, PathFormat.CSV, name="d", bounds=PathBounds(max_length=111_000.0))
     path = parse_path(text, PathFormat.CSV, name="d", bounds=PathBounds(max_length=111_300.0))
     assert path.length == pytest.approx(111_195.0, rel=5e-3)  # the WGS84 local plane
+
+
+# -- named segments (a CSV ``segment`` column) ------------------------------------------------
+
+
+def _rows_csv(named: bool = True) -> str:
+    """A 30 m straight east, then a 30 m straight north: segments A (0-30 m), B (30-60 m)."""
+    rows = [f"{x:.1f},0.0,{'A' if named else ''}" for x in np.arange(0.0, 30.0, 0.5)]
+    rows += [f"30.0,{y:.1f},{'B' if named else ''}" for y in np.arange(0.0, 30.01, 0.5)]
+    return "# datum: 45.0, 3.0, 300.0\nx,y,segment\n" + "\n".join(rows) + "\n"
+
+
+def test_a_segment_column_names_the_stretches_of_the_path() -> None:
+    path = parse_path(_rows_csv(), PathFormat.CSV, name="rows", smoothing_length=0.0)
+    assert [label for _, label in path.named_segments] == ["A", "B"]
+    (a_start, _), (b_start, _) = path.named_segments
+    assert a_start == 0.0
+    assert b_start == pytest.approx(30.0, abs=0.05)  # the corner, on the built path
+    assert path.segment_name_at(0.0) == "A"
+    assert path.segment_name_at(29.0) == "A"
+    assert path.segment_name_at(31.0) == "B"
+    assert path.segment_name_at(path.length + 5.0) == "B"  # past the end: the last one
+    assert path.segment_name_at(-1.0) is None
+    # the names survive the path-load child process (pickled)
+    import pickle
+
+    again = pickle.loads(pickle.dumps(path))
+    assert again.named_segments == path.named_segments
+
+
+def test_without_names_there_are_no_segments() -> None:
+    plain = parse_path(_rows_csv(named=False), PathFormat.CSV, name="p", smoothing_length=0.0)
+    assert plain.segment_name_at(10.0) is None
+    text = "# datum: 45.0, 3.0, 300.0\nx,y\n0,0\n10,0\n20,0\n"
+    assert parse_path(text, PathFormat.CSV, name="p").named_segments == ()
+
+
+def test_a_bad_segment_name_is_an_error_naming_the_line() -> None:
+    text = "# datum: 45.0, 3.0, 300.0\nx,y,segment\n0,0,A\n10,0," + "x" * 65 + "\n20,0,B\n"
+    with pytest.raises(PathError, match="line 4: segment name"):
+        parse_path(text, PathFormat.CSV, name="p")
+    with pytest.raises(PathError, match="'segment' more than once"):
+        parse_path("x,y,segment,segment\n0,0,A,A\n10,0,A,A\n", PathFormat.CSV, name="p")

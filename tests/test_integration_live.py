@@ -42,7 +42,10 @@ class Recorder:
     def __init__(self, daemon: Daemon) -> None:
         self.ticks: list[tuple[float, bool, Mode, frozenset[Fault]]] = []
         self.overruns: list[int] = []  # the daemon's running overrun count at each tick
+        # per tick: the instant the decision was made for, and the daemon's last fix then
+        self.decisions: list[tuple[float, float | None]] = []
         self.stats = daemon.stats
+        self.estimator = daemon.core.estimator
         daemon.on_tick(self.record)
         self.clock = daemon.clock
 
@@ -55,6 +58,7 @@ class Recorder:
     def record(self, output: Snapshot) -> None:
         self.overruns.append(self.stats.overruns)
         self.ticks.append((self.clock(), output.enabled, output.mode, output.faults))
+        self.decisions.append((output.at, self.estimator.gnss_at))
 
 
 async def start(
@@ -115,7 +119,7 @@ def test_drives_the_field_within_the_offline_bounds(tmp_path: FilePath) -> None:
 def test_nmea_cut_disables_within_the_bound(tmp_path: FilePath) -> None:
     scenario = load_scenario(SCENARIO)
 
-    async def main() -> tuple[float, float, Recorder, float]:
+    async def main() -> tuple[float, float, Recorder]:
         session = LiveSession.create(
             scenario, scenario.runs[0], tmp_path, speed=1.0, config_extra=RELAXED
         )
@@ -124,25 +128,29 @@ def test_nmea_cut_disables_within_the_bound(tmp_path: FilePath) -> None:
         session.vehicle.pause_gnss(True)
         cut_at = session.daemon.clock()
         await asyncio.sleep(1.0)
-        last_fix = session.daemon.core.estimator.gnss_at
-        assert last_fix is not None
-        bound = last_fix + session.config.supervisor.gnss_max_age
         await finish(session, vehicle, daemon)
-        return cut_at, bound, recorder, 1.0 / session.config.control.rate
+        return cut_at, session.config.supervisor.gnss_max_age, recorder
 
-    cut_at, bound, recorder, period = asyncio.run(main())
-    after_cut = [
-        (t, enabled, mode, faults) for t, enabled, mode, faults in recorder.ticks if t >= cut_at
-    ]
-    first_disabled = next(t for t, enabled, _, _ in after_cut if not enabled)
-    # Enabled until the staleness threshold, disabled within two ticks after it (ticks, not
-    # wall seconds: a busy machine stretches ticks, not their order).
-    assert first_disabled > bound - period
-    assert ticks_after([t for t, *_ in recorder.ticks], bound, first_disabled) <= 1
-    faults = next(f for t, enabled, _, f in after_cut if not enabled)
+    cut_at, max_age, recorder = asyncio.run(main())
+    index = next(
+        i for i, (t, enabled, _, _) in enumerate(recorder.ticks) if t >= cut_at and not enabled
+    )
+    assert recorder.ticks[index - 1][1], "not steering when the receiver went silent"
+    # Judged on the daemon's own clock: each decision's instant and its last fix then (a
+    # loaded machine delays the callback that records a tick, not the decision).
+    decided = [at for at, _ in recorder.decisions]
+    first_disabled, last_fix = recorder.decisions[index]
+    assert last_fix is not None
+    bound = last_fix + max_age
+    # Enabled until the staleness threshold, disabled at the first decision past it (ticks,
+    # not wall seconds: a busy machine stretches ticks, not their order).
+    assert first_disabled > bound
+    assert all(at <= bound for at in decided[:index] if at >= last_fix)
+    assert ticks_after(decided, bound, first_disabled) == 0
+    faults = recorder.ticks[index][3]
     assert Fault.GNSS_STALE in faults
     # It stays disabled: never re-engaged by itself.
-    assert not any(enabled for t, enabled, _, _ in after_cut if t > first_disabled)
+    assert not any(enabled for _, enabled, _, _ in recorder.ticks[index:])
 
 
 def test_malformed_input_is_counted_and_ignored(tmp_path: FilePath) -> None:

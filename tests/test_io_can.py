@@ -32,7 +32,7 @@ from typing import Any, ClassVar
 
 import can
 import pytest
-from conftest import cpu_share
+from conftest import RunQueueClock, cpu_share
 from structlog.testing import capture_logs
 
 from implementd.errors import ConfigError
@@ -690,6 +690,7 @@ def test_flood_of_unknown_ids_neither_starves_the_loop_nor_floods_the_log(
     n_frames = max(500, int(round(10_000 * share, -2)))
     ticks: list[tuple[float, float]] = []  # (due, lateness)
     windows: dict[str, float] = {}
+    cpu_wait = RunQueueClock()  # the ticker thread's time waiting for a CPU
 
     def flood(bus: can.BusABC) -> None:
         frame = can.Message(arbitration_id=0x6A0, is_extended_id=False, data=bytes(8))
@@ -707,7 +708,9 @@ def test_flood_of_unknown_ids_neither_starves_the_loop_nor_floods_the_log(
         while not stop.is_set():
             due += period
             await asyncio.sleep(max(0.0, due - loop.time()))
-            ticks.append((due, loop.time() - due))
+            woke = loop.time()
+            cpu_wait.sample(woke)
+            ticks.append((due, woke - due))
 
     async def body() -> None:
         link, sink = wire(virtual(channel), protocol)
@@ -734,8 +737,13 @@ def test_flood_of_unknown_ids_neither_starves_the_loop_nor_floods_the_log(
                 await link.close()
         assert sink.rejected == {"unknown_id": n_frames}
         assert sink.accepted == 0
-        baseline = sorted(late for due, late in ticks if due < windows["from"])
-        flooded = sorted(late for due, late in ticks if windows["from"] <= due <= windows["to"])
+        # Each tick's lateness less the time the ticker's thread was kept waiting for a CPU
+        # meanwhile (the machine's share, e.g. a whole-process stall: the catch-up ticks after
+        # it are late by the stall), in both windows alike.
+        net = [(due, max(0.0, late - cpu_wait.waited(due, due + late))) for due, late in ticks]
+        baseline = sorted(late for due, late in net if due < windows["from"])
+        flooded = sorted(late for due, late in net if windows["from"] <= due <= windows["to"])
+        waited = cpu_wait.waited(windows["from"], windows["to"])
         assert len(baseline) >= 50
         assert len(flooded) >= 50  # the ticker really ran through the flood
 
@@ -750,7 +758,7 @@ def test_flood_of_unknown_ids_neither_starves_the_loop_nor_floods_the_log(
             f"lateness p50/p90/max {pct(flooded, 0.5) * 1e3:.1f}/{pct(flooded, 0.9) * 1e3:.1f}/"
             f"{flooded[-1] * 1e3:.1f} ms, undisturbed {pct(baseline, 0.5) * 1e3:.1f}/"
             f"{pct(baseline, 0.9) * 1e3:.1f}/{baseline[-1] * 1e3:.1f} ms (p90 bound "
-            f"{bound * 1e3:.1f} ms)"
+            f"{bound * 1e3:.1f} ms), net of {waited * 1e3:.0f} ms waiting for a CPU"
         )
         assert pct(flooded, 0.9) <= bound
         warnings = [e for e in logs if e["log_level"] == "warning"]

@@ -30,7 +30,7 @@ from implementd.core.geodesy import Datum
 from implementd.core.geometry import tool_point
 from implementd.core.laws import LawName
 from implementd.core.path import MatchStatus, Path, PathTracker
-from implementd.core.supervisor import Fault, Mode
+from implementd.core.supervisor import Fault, Mode, root_faults
 from implementd.errors import ConfigError
 from implementd.formats.audit import LAW_HEADER, audit_file
 from implementd.formats.config import DaemonConfig, load_config
@@ -111,9 +111,16 @@ def test_first_fault_follows_the_fault_enumeration_order() -> None:
 
 
 @given(st.sets(st.sampled_from(list(Fault)), min_size=1))
-def test_first_fault_is_the_lowest_ranked_active_fault(faults: set[Fault]) -> None:
+def test_first_fault_is_the_lowest_ranked_root_fault(faults: set[Fault]) -> None:
     order = list(Fault)
-    assert first_fault(frozenset(faults)) == min(faults, key=order.index).value
+    roots = root_faults(frozenset(faults))
+    assert first_fault(frozenset(faults)) == min(roots, key=order.index).value
+
+
+def test_first_fault_is_a_root_not_a_symptom_that_ranks_first() -> None:
+    # bus-off silences the encoder: encoder_stale ranks first but is the symptom
+    faults = frozenset({Fault.ENCODER_STALE, Fault.CAN_BUS_OFF})
+    assert first_fault(faults) == "can_bus_off"
 
 
 def test_format_line_leaves_unknown_numbers_empty_and_quotes_text() -> None:
@@ -854,3 +861,25 @@ def test_live_daemon_writes_its_telemetry_file(tmp_path: FilePath) -> None:
 
 def point_rows(file: FilePath) -> list[str]:
     return file.read_text().splitlines()[1:] if file.exists() else []
+
+
+def test_daemon_telemetry_names_the_segment_from_the_paths_segment_names(
+    tmp_path: FilePath,
+) -> None:
+    """The scenario's named segments reach the daemon through its path CSV's ``segment``
+    column; each row's ``segment`` is the name at the daemon's own s (ground truth's differs
+    only where the estimated and the true s straddle a boundary)."""
+    file, truth = closed_loop(tmp_path)
+    assert "segment" in (tmp_path / "path.csv").read_text().splitlines()[2]
+    daemon = read_telemetry(file)
+    names = {seg.name for seg in load_scenario(SCENARIO).segments}
+    known = np.isfinite(daemon.columns["s"])
+    assert known.sum() > 500
+    on_path = [seg for seg, k in zip(daemon.segments, known, strict=True) if k]
+    assert set(on_path) <= names
+    assert "" not in on_path
+    assert {"L1", "C1"} <= set(on_path)  # it drove from the first straight into the curve
+    agree = [d == t.segment for d, t, k in zip(daemon.segments, truth, known, strict=True) if k]
+    assert np.mean(agree) > 0.98
+    # no s, no segment
+    assert all(seg == "" for seg, k in zip(daemon.segments, known, strict=True) if not k)

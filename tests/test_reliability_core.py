@@ -650,8 +650,9 @@ CASES: tuple[Case, ...] = (
         "nmea-position-jump-5m",
         "disabled",
         nmea=_nmea_jump,
-        # No pose for the tick: no projection, so the path-derived checks fail at once.
-        faults=frozenset({Fault.OFF_PATH, Fault.TOOL_DEVIATION}),
+        # No pose for the tick: position_jump, the root; no projection, so the path-derived
+        # checks fail at once too (its symptoms).
+        faults=frozenset({Fault.POSITION_JUMP, Fault.OFF_PATH, Fault.TOOL_DEVIATION}),
     ),
     Case(
         "nmea-receiver-silent",
@@ -1003,7 +1004,7 @@ def _request(handler: ControlHandler, now: float, **fields: object) -> dict[str,
     import json
 
     raw = handler.handle_line(json.dumps(fields).encode() + b"\n", now)
-    if isinstance(raw, Pending):
+    while isinstance(raw, Pending):
         raw = handler.complete(raw, _RUNNER.execute(raw.effect), now)
     reply = json.loads(raw)
     assert isinstance(reply, dict)

@@ -27,8 +27,9 @@ from pathlib import Path as FilePath
 
 import can
 import pytest
+import structlog
 from can.interfaces.virtual import VirtualBus
-from conftest import Pace, assert_kept_pace, cpu_share, ticks_after, tolerant
+from conftest import Pace, RunQueueClock, assert_kept_pace, cpu_share, ticks_after, tolerant
 
 from implementd.core.connection import Snapshot
 from implementd.core.inputs import InputKind
@@ -60,9 +61,18 @@ class Recorder:
     def __init__(self, daemon: Daemon) -> None:
         self.rows: list[Row] = []
         self.clock = daemon.clock
+        self.cpu_wait = RunQueueClock()  # the loop thread's time waiting for a CPU
         daemon.on_tick(self.record)
 
+    def pace(self, start: float, end: float, period: float = 0.02) -> Pace:
+        """The loop's pace over [start, end] (50 Hz ticks), net of the time the machine kept
+        its thread off the CPU for longer than a period (a whole-process stall)."""
+        times = [r.t for r in self.rows]
+        lost = self.cpu_wait.lost(times, start, end, period)
+        return Pace.of(times, start, end, waited=lost)
+
     def record(self, out: Snapshot) -> None:
+        self.cpu_wait.sample(self.clock())
         self.rows.append(
             Row(
                 self.clock(),
@@ -237,11 +247,12 @@ def test_flood_of_10k_unknown_frames_per_second_does_not_starve_the_loop(
         assert await wait_until(lambda: unknown() >= sent[0], 1.0), (unknown(), sent[0])
         drained, cpu2 = session.daemon.clock(), time.process_time()
         await asyncio.sleep(BASELINE)
-        after_to = session.daemon.clock()
-        times = [r.t for r in recorder.rows]
-        flooded = Pace.of(times, began, ended)
-        before = Pace.of(times, before_from, began)
-        after = Pace.of(times, drained, after_to)
+        after_to, cpu3 = session.daemon.clock(), time.process_time()
+        # net of the time the loop's thread waited for a CPU (a whole-process stall of the
+        # machine's making), in the three windows alike
+        flooded = recorder.pace(began, ended)
+        before = recorder.pace(before_from, began)
+        after = recorder.pace(drained, after_to)
         rows = [r for r in recorder.rows if began <= r.t <= ended]
         assert sent[0] >= 0.9 * per_second * duration, sent[0]
         # the loop kept its pace (against its own, undisturbed) and kept steering
@@ -251,10 +262,19 @@ def test_flood_of_10k_unknown_frames_per_second_does_not_starve_the_loop(
         )
         # What the flood costs, in CPU time (a busy machine stretches wall time, not work):
         # this process's CPU over the flood, less its undisturbed rate, per frame; at 10,000
-        # frames/s it must leave a core more than half free for the loop.
-        idle_rate = (cpu1 - cpu0) / (began - before_from)
-        per_frame = (cpu2 - cpu1 - idle_rate * (drained - began)) / sent[0]
-        print(f"observed: {per_frame * 1e6:.1f} us of CPU per frame (bound 50 us)")
+        # frames/s it must leave a core more than half free for the loop. The undisturbed rate
+        # (the simulator and the daemon at 50 Hz) varies from second to second on a loaded
+        # machine by more than a scaled-down flood costs: it is the busier of the windows before
+        # and after the flood, both measured in this run.
+        idle_rates = (
+            (cpu1 - cpu0) / (began - before_from),
+            (cpu3 - cpu2) / (after_to - drained),
+        )
+        per_frame = (cpu2 - cpu1 - max(idle_rates) * (drained - began)) / sent[0]
+        print(
+            f"observed: {per_frame * 1e6:.1f} us of CPU per frame (bound 50 us; undisturbed "
+            f"{idle_rates[0]:.0%} and {idle_rates[1]:.0%} of a core)"
+        )
         assert per_frame * 10_000 <= 0.5
         # In wall time, against its own pace undisturbed: the flood adds thread hand-offs per
         # frame, which an overloaded machine stretches; half the pace still fails a loop that
@@ -352,12 +372,18 @@ def test_encoder_silent_disables_within_the_bound(tmp_path: FilePath) -> None:
         )
         assert late <= 1
         assert Fault.ENCODER_STALE in row.faults
+        # the one log line of the transition names the root apart from its symptoms
+        to_fault = [e for e in logs if e["event"] == "mode_transition" and e["to_mode"] == "fault"]
+        assert to_fault, logs
+        assert to_fault[0]["root_faults"] == ["encoder_stale"]
+        assert to_fault[0]["reason"].startswith("fault condition: encoder_stale")
         await asyncio.sleep(0.3)
         vehicle.set_silent(MessageKind.STEER_ANGLE_SENSOR, False)
         assert await wait_until(lambda: session.daemon.core.mode is Mode.READY, 4.0)
         assert_never_reengaged(recorder.rows, row.t)
 
-    run_live(tmp_path, body, extra=tolerant("encoder_max_age"))
+    with structlog.testing.capture_logs() as logs:
+        run_live(tmp_path, body, extra=tolerant("encoder_max_age"))
 
 
 def test_operator_override_disables_and_never_reengages(tmp_path: FilePath) -> None:

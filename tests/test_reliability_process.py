@@ -380,10 +380,13 @@ async def client(stop):
         finally:
             writer.close()
 async def main():
-    stop = time.monotonic() + duration
+    began = time.monotonic()
+    stop = began + duration
     await asyncio.gather(*(client(stop) for _ in range(clients)))
-asyncio.run(main())
-print(replies[0])
+    return began, time.monotonic()
+began, ended = asyncio.run(main())
+# the flood's own window (CLOCK_MONOTONIC is the machine's): without this interpreter's start
+print(replies[0], began, ended)
 """
 
 
@@ -391,7 +394,9 @@ def test_control_socket_flood_while_engaged_keeps_the_loop_rate() -> None:
     """Four clients (another process) send garbage as fast as the socket takes it for 3 s.
 
     The loop's pace through the flood is compared with its pace over 2 s before and after it,
-    in the same run under the same load (the set-points' times as the bus saw them).
+    in the same run under the same load (the set-points' times as the bus saw them). The flood's
+    window is the one the flooder measured itself: on a busy machine its interpreter takes
+    seconds to start, a CPU competitor that has nothing to do with the socket.
     """
     workdir = short_dir()
     duration = 3.0
@@ -405,7 +410,6 @@ def test_control_socket_flood_while_engaged_keeps_the_loop_rate() -> None:
             await asyncio.sleep(0.5)
             windows.append(time.monotonic())
             await asyncio.sleep(BASELINE)
-            began = time.monotonic()
             flooder = await asyncio.create_subprocess_exec(
                 sys.executable,
                 "-c",
@@ -416,11 +420,11 @@ def test_control_socket_flood_while_engaged_keeps_the_loop_rate() -> None:
                 stdout=asyncio.subprocess.PIPE,
             )
             out, _ = await asyncio.wait_for(flooder.communicate(), duration + 20.0)
-            ended = time.monotonic()
+            count, began, ended = out.decode().split()
             await asyncio.sleep(BASELINE)
             windows.append(time.monotonic())
             status = await control(r.socket, {"cmd": "status"})
-            return list(r.wire.setpoints), began, ended, int(out.decode().strip()), status
+            return list(r.wire.setpoints), float(began), float(ended), int(count), status
 
     frames, began, ended, replies, status = asyncio.run(main())
     window = [f for f in frames if began <= f[0] <= ended]

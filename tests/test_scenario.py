@@ -555,3 +555,21 @@ def test_start_state_beyond_the_end_is_clamped(tmp_path: Path) -> None:
     scenario = load(tmp_path, variant(start={"s": 1000.0, "lateral_offset": 0.0}))
     pose = start_state(scenario, scenario.runs[0]).pose
     assert (pose.x, pose.y) == pytest.approx(scenario.path.point_at(scenario.path.length))
+
+
+def test_the_scenario_path_carries_its_segment_names(tmp_path: Path) -> None:
+    scenario = load(tmp_path, copy.deepcopy(BASE))
+    path = scenario.path
+    assert [label for _, label in path.named_segments] == [s.name for s in scenario.segments]
+    for seg in scenario.segments:
+        middle = 0.5 * (seg.start + seg.end)
+        assert path.segment_name_at(middle) == scenario.segment_at(middle) == seg.name
+        start = next(s for s, label in path.named_segments if label == seg.name)
+        assert start == pytest.approx(seg.start, abs=0.1)
+
+
+def test_a_segment_name_that_a_path_csv_cannot_carry_is_refused(tmp_path: Path) -> None:
+    data = copy.deepcopy(BASE)
+    data["path"]["segments"][0]["name"] = "row 1, west"
+    with pytest.raises(ScenarioError, match=r"path\.segments\[0\]\.name"):
+        load(tmp_path, data)

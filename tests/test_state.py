@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import cast
 
@@ -16,7 +17,7 @@ from structlog.typing import FilteringBoundLogger
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
 from implementd.errors import ConfigError
-from implementd.formats.state import PersistedState, state_from_json, state_to_json
+from implementd.formats.state import PathRecord, PersistedState, state_from_json, state_to_json
 from implementd.io.state_file import StateStore
 
 STATE = PersistedState(
@@ -54,7 +55,8 @@ def test_round_trip(tmp_path: Path) -> None:
     assert not store.temp_path.exists()
     document = json.loads((tmp_path / "state.json").read_text())
     assert document["format"] == "implementd-state"
-    assert document["version"] == 1
+    assert document["version"] == 2
+    assert document["path"] is None
     assert document["gains"] == {"k_y": 0.3, "k_theta": 0.8, "kp": 0.2, "kd": 0.9}
     assert document["implement"]["ts"] == -2.5
 
@@ -92,6 +94,29 @@ def full_text() -> str:
     return state_to_json(STATE)
 
 
+WITH_PATH = replace(STATE, path=PathRecord("/srv/paths/row-3.csv", "a" + "0" * 63))
+
+
+def path_text() -> str:
+    return state_to_json(WITH_PATH)
+
+
+def test_the_loaded_path_round_trips_with_its_hash(tmp_path: Path) -> None:
+    store, log = store_at(tmp_path / "state.json")
+    store.save(WITH_PATH)
+    assert store.load() == WITH_PATH
+    document = json.loads((tmp_path / "state.json").read_text())
+    assert document["path"] == {"file": "/srv/paths/row-3.csv", "sha256": "a" + "0" * 63}
+    assert log.warnings == []
+
+
+def test_a_version_1_file_is_still_read_without_a_path(tmp_path: Path) -> None:
+    document = json.loads(full_text())
+    document["version"] = 1
+    del document["path"]
+    assert state_from_json(json.dumps(document)) == STATE
+
+
 @pytest.mark.parametrize(
     ("content", "reason"),
     [
@@ -100,8 +125,13 @@ def full_text() -> str:
         (b"\x00" * 64, "not valid JSON"),
         (b"\xff\xfe\x00garbage", "not UTF-8"),
         (b"[1, 2]", "must be a JSON object"),
-        (full_text().replace('"version": 1', '"version": 2').encode(), "unknown version 2"),
-        (full_text().replace('"version": 1', '"version": "1"').encode(), "version"),
+        (full_text().replace('"version": 2', '"version": 3').encode(), "unknown version 3"),
+        (full_text().replace('"version": 2', '"version": "2"').encode(), "version"),
+        (path_text().replace('"version": 2', '"version": 1').encode(), "path: unknown key"),
+        (path_text().replace("/srv/paths", "srv/paths").encode(), "path.file"),
+        (path_text().replace('"sha256": "a', '"sha256": "A').encode(), "path.sha256"),
+        (path_text().replace('"sha256":', '"size": 1, "sha256":').encode(), "path.size"),
+        (full_text().replace('"path": null', '"path": 3').encode(), "path: must be an object"),
         (full_text().replace("implementd-state", "other").encode(), "format"),
         (full_text().replace('"desired-deviation"', '"pid"').encode(), "law"),
         (full_text().replace('"k_y": 0.3', '"k_y": 0.0').encode(), "gains.k_y"),

@@ -15,8 +15,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from implementd.core.supervisor import (
+    IMPLIED,
     REQUEST_EVENTS,
     STEP_EVENTS,
+    SYMPTOMS,
     TRANSITIONS,
     BusState,
     CommandKind,
@@ -30,7 +32,9 @@ from implementd.core.supervisor import (
     SupervisorThresholds,
     Transition,
     describe_faults,
+    first_root,
     fix_qualities_at_least,
+    root_faults,
 )
 from implementd.errors import ConfigError
 
@@ -223,6 +227,7 @@ FAULT_CASES: list[tuple[Fault, str, Overrides]] = [
     (Fault.HEADING_STALE, "old", lambda t: {"heading_at": t - 0.31}),
     (Fault.HEADING_STALE, "never", lambda t: {"heading_at": None}),
     (Fault.HEADING_UNCERTAIN, "motion", lambda t: {"heading_uncertain": True}),
+    (Fault.POSITION_JUMP, "flag", lambda t: {"position_jump": True}),
     (Fault.ENCODER_STALE, "old", lambda t: {"encoder_at": t - 0.06}),
     (Fault.ENCODER_STALE, "never", lambda t: {"encoder_at": None}),
     (Fault.ENCODER_INVALID, "flag", lambda t: {"encoder_valid": False}),
@@ -828,6 +833,7 @@ STABLE_FAULT_NAMES = {
     "fix_unsettled",
     "heading_stale",
     "heading_uncertain",
+    "position_jump",
     "encoder_stale",
     "encoder_invalid",
     "speed_stale",
@@ -1020,3 +1026,77 @@ def test_random_histories_keep_the_safety_invariants(
                     assert fault in d.faults, field
             if inputs.speed_from_can and _stale(inputs.speed_at, t, TH.speed_max_age):
                 assert Fault.SPEED_STALE in d.faults
+
+
+# -- root causes and symptoms (SYMPTOMS, root_faults) -----------------------------------------
+
+
+def test_the_causal_table_places_every_fault() -> None:
+    """Completeness: every fault has a row (a new one must be placed in the causal order), the
+    rows name faults only, no fault brings itself about, and the order is acyclic."""
+    assert isinstance(SYMPTOMS, MappingProxyType)
+    assert set(SYMPTOMS) == set(Fault)
+    for fault, symptoms in SYMPTOMS.items():
+        assert isinstance(symptoms, frozenset)
+        assert symptoms <= set(Fault)
+        assert fault not in IMPLIED[fault], f"{fault.value} is in a cycle"
+        assert symptoms <= IMPLIED[fault]
+        for symptom in symptoms:
+            assert IMPLIED[symptom] <= IMPLIED[fault]  # closure is transitive
+
+
+def test_the_causal_table_is_the_one_in_the_docstring() -> None:
+    """The module docstring's table lists exactly the non-empty rows."""
+    import implementd.core.supervisor as module
+
+    doc = module.__doc__ or ""
+    listed: dict[str, set[str]] = {}
+    for line in doc.splitlines():
+        match = re.match(r"^\s{8}([a-z0-9_]+)\s+->\s+(.*)$", line)
+        if match:
+            names = re.sub(r"\(.*\)", "", match.group(2))
+            listed[match.group(1)] = {n.strip() for n in names.split(",") if n.strip()}
+    expected = {f.value: {s.value for s in v} for f, v in SYMPTOMS.items() if v}
+    assert listed == expected
+
+
+def test_missing_pose_causes_are_roots_and_their_symptoms_are_not() -> None:
+    pose = frozenset({Fault.OFF_PATH, Fault.TOOL_DEVIATION})
+    for cause in (Fault.POSITION_JUMP, Fault.ENCODER_STALE, Fault.ENCODER_INVALID):
+        faults = pose | {cause}
+        assert root_faults(faults) == {cause}
+        assert first_root(faults) is cause
+    # the first root, not the first fault in enumeration order: bus-off silences the encoder
+    bus_off = frozenset({Fault.ENCODER_STALE, Fault.CAN_BUS_OFF, Fault.ECU_STALE}) | pose
+    assert root_faults(bus_off) == {Fault.CAN_BUS_OFF}
+    assert first_root(bus_off) is Fault.CAN_BUS_OFF
+    # independent causes are all roots
+    both = frozenset({Fault.GNSS_STALE, Fault.HEADING_STALE, Fault.FIX_UNSETTLED}) | pose
+    assert root_faults(both) == {Fault.GNSS_STALE, Fault.HEADING_STALE}
+    assert root_faults(pose) == {Fault.OFF_PATH}
+    assert first_root(frozenset()) is None
+
+
+@given(st.frozensets(st.sampled_from(list(Fault))))
+def test_roots_and_symptoms_partition_the_faults(faults: frozenset[Fault]) -> None:
+    roots = root_faults(faults)
+    assert roots <= faults
+    assert bool(roots) == bool(faults)  # acyclic: a non-empty set has a root
+    for fault in faults - roots:  # each symptom is brought about by a root present
+        assert any(fault in IMPLIED[root] for root in roots)
+    for root in roots:
+        assert not any(root in IMPLIED[other] for other in faults)
+    first = first_root(faults)
+    assert first is None if not faults else first in roots
+
+
+def test_a_transition_reason_names_roots_apart_from_symptoms() -> None:
+    sup, t = engaged_supervisor()
+    t += DT
+    d = sup.step(healthy(t, position_jump=True, lateral=None, tool_lateral=None), t)
+    assert d.mode is F
+    assert d.faults == {Fault.POSITION_JUMP, Fault.OFF_PATH, Fault.TOOL_DEVIATION}
+    assert d.roots == {Fault.POSITION_JUMP}
+    (tr,) = d.transitions
+    assert tr.roots == {Fault.POSITION_JUMP}
+    assert tr.reason == "fault condition: position_jump (symptoms: off_path, tool_deviation)"

@@ -214,6 +214,10 @@ def _check_state(config: DaemonConfig, checks: list[Check], turn: Tightest | Non
     from implementd.core.selection import h5_policy
 
     restored = f"restored at start: law {state.law.value}, implement {_geometry(state.implement)}"
+    if state.path is not None:
+        checks.append(
+            _saved_path_check(state.path.file, state.path.sha256, config.path.max_file_bytes)
+        )
     implement, kept = state.implement, ""
     if turn is not None and not (h5 := h5_policy(state.law, state.implement, turn)).ok:
         # as ControlHandler.restore: the configured implement is kept, the law and gains not
@@ -226,6 +230,30 @@ def _check_state(config: DaemonConfig, checks: list[Check], turn: Tightest | Non
         checks.append(
             Check("state", Status.WARN if kept else Status.OK, f"{file}: {restored}{kept}")
         )
+
+
+def _saved_path_check(file: str, sha256: str, max_bytes: int) -> Check:
+    """The path the state file names: the daemon reloads it at start only if unchanged."""
+    import hashlib
+
+    from implementd.io.files import read_bounded
+
+    try:
+        digest = hashlib.sha256(read_bounded(file, max_bytes=max_bytes, what="path file"))
+    except ValueError as err:  # PathError: missing, not a regular file, too large
+        return Check(
+            "state.path",
+            Status.WARN,
+            f"{err}: the daemon will start without a path (configured path.file not used)",
+        )
+    if digest.hexdigest() != sha256:
+        return Check(
+            "state.path",
+            Status.WARN,
+            f"{file}: changed since it was loaded: the daemon will start without a path "
+            "(configured path.file not used)",
+        )
+    return Check("state.path", Status.OK, f"{file}: unchanged, reloaded at start (over path.file)")
 
 
 def _check_path(config: DaemonConfig, checks: list[Check]) -> Path | None:

@@ -348,7 +348,9 @@ def _faults_lines(faults: object) -> list[str]:
     lines = ["faults"]
     for fault in items:
         fault = _dict(fault)
-        lines.append(f"  - {fault.get('name', '?')}: {fault.get('description', '')}")
+        causes = fault.get("symptom_of") or []
+        cause = f" (symptom of {', '.join(map(str, causes))})" if causes else ""
+        lines.append(f"  - {fault.get('name', '?')}: {fault.get('description', '')}{cause}")
     return lines
 
 

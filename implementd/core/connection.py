@@ -90,6 +90,8 @@ from implementd.core.supervisor import (
     SupervisorInputs,
     Transition,
     describe_faults,
+    first_root,
+    root_faults,
 )
 from implementd.errors import CanEncodeError, ConfigError
 from implementd.formats.config import DaemonConfig
@@ -122,7 +124,7 @@ class Snapshot:
     # the decision
     mode: Mode
     faults: frozenset[Fault]
-    first_fault: Fault | None
+    first_fault: Fault | None  # the first root cause in Fault order (CTRL_STATUS, telemetry)
     law_reason: str | None
     command_kind: CommandKind
     transitions: tuple[Transition, ...]
@@ -170,11 +172,18 @@ class Snapshot:
     settings: ControlSettings | None = None
     law_tick: TickResult | None = None
     path: Path | None = None
+    # the name of the path segment at s, when the path names its segments (core.path)
+    segment: str | None = None
 
     @property
     def reasons(self) -> tuple[str, ...]:
         """Human-readable fault lines, in :class:`Fault` order (built on demand)."""
         return describe_faults(self.faults, self.law_reason)
+
+    @property
+    def root_faults(self) -> frozenset[Fault]:
+        """The root causes among ``faults``; the others are their symptoms (supervisor)."""
+        return root_faults(self.faults)
 
     def as_dict(self) -> dict[str, object]:
         """The snapshot as one flat JSON-able mapping: enums as their values, no frames."""
@@ -265,6 +274,7 @@ class Connection:
         self._speed: SpeedReading | None = None
         self._ecu: EcuStatus | None = None
         self._hold_angle: float | None = None
+        self._jumped = False  # the pose was dropped for a position jump, no epoch since
         self._ticks = 0
         self._counts: dict[str, int] = dict.fromkeys(
             (
@@ -313,6 +323,14 @@ class Connection:
             path, self._settings, capture_distance=self.config.path.capture_distance
         )
         self.estimator.invalidate()
+        self._jumped = False
+
+    def unload_path(self) -> None:
+        """Drop the path (between ticks): no_path until one is loaded."""
+        self.controller = None
+        self._datum = None
+        self.estimator.invalidate()
+        self._jumped = False
 
     def apply_settings(self, settings: ControlSettings) -> None:
         self._settings = settings
@@ -387,6 +405,7 @@ class Connection:
             if math.hypot(east - ax, north - ay) > self.max_position_jump:
                 self._counts["position_jumps"] += 1
                 estimator.invalidate()
+                self._jumped = True
                 return
         estimator.on_position(east, north, int(fix.quality), fix.received_at)
         if self._motion is not None:
@@ -491,6 +510,8 @@ class Connection:
         steering = self._steering
         measured = self.measured_angle(now)
         estimate = self.estimate(now)
+        if estimate is not None:
+            self._jumped = False
         controller = self.controller
         result: TickResult | None = None
         sliding = self.sliding
@@ -564,6 +585,7 @@ class Connection:
                 law_speed_too_low=speed_too_low,
                 h5_ok=h5_ok,
                 heading_uncertain=self._heading_uncertain(),
+                position_jump=self._jumped,
             ),
             now,
         )
@@ -587,12 +609,7 @@ class Connection:
             self._hold_angle = None
         frames = self._command_frames(angle, enabled, now)
         faults = decision.faults
-        first_fault: Fault | None = None
-        if faults:
-            for candidate in _FAULT_ORDER:
-                if candidate in faults:
-                    first_fault = candidate
-                    break
+        first_fault = first_root(faults)
         settings = self._settings
         if self._status_due(now):
             frames = frames + self._status_frames(decision.mode, first_fault, tool, settings)
@@ -647,6 +664,11 @@ class Connection:
             settings=settings,
             law_tick=result,
             path=controller.path if controller is not None else None,
+            segment=(
+                controller.path.segment_name_at(s)
+                if controller is not None and s is not None
+                else None
+            ),
         )
         self._last = snapshot
         return snapshot

@@ -15,6 +15,12 @@ therefore represented exactly, and projections onto them are exact to rounding, 
 error of spacing^2 c / 8. Heading, curvature and dc/ds are interpolated linearly in s inside a
 segment (exact for a circle, whose heading is linear in s).
 
+Named segments. A path file (a CSV ``segment`` column) or a scenario may name stretches of the
+path (rows, headlands). ``from_enu`` takes ``segment_breaks``, (input point index, name) pairs
+where a name begins; each break's s is the input polyline's arc length to that point, scaled to
+the built path's length (smoothing shortens a noisy polyline a little; the break moves with
+it). :meth:`Path.segment_name_at` gives the name at s (None where there is none).
+
 Construction (``Path.from_enu``):
 
 1. Validate (finite, at least two distinct points, long enough), drop consecutive duplicates,
@@ -88,6 +94,7 @@ KD tree is imported where it is used, so that importing the model costs numpy on
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -447,6 +454,8 @@ class Path:
         "_length",
         "_max_abs_curvature",
         "_name",
+        "_named",
+        "_named_s",
         "_nseg",
         "_psi",
         "_reach",
@@ -468,6 +477,8 @@ class Path:
     _length: float
     _max_abs_curvature: float
     _name: str
+    _named: tuple[tuple[float, str], ...]
+    _named_s: tuple[float, ...]
     _nseg: int
     _psi: FloatArray
     _reach: float
@@ -496,8 +507,11 @@ class Path:
         datum: Datum | None = None,
         extend: bool = False,
         name: str = "",
+        named_segments: Sequence[tuple[float, str]] = (),
     ) -> None:
         """Low level: vertices already uniform in arc length, heading unwrapped or not.
+
+        ``named_segments``: (start s, name) pairs in increasing s (an empty name: unnamed).
 
         Prefer :meth:`from_enu`, :meth:`from_geodetic`, :meth:`ab_line` or
         :func:`implementd.io.files.load_path`.
@@ -566,6 +580,12 @@ class Path:
         self._datum = datum
         self._extend = bool(extend)
         self._name = str(name)
+        named = tuple((float(start), str(label)) for start, label in named_segments)
+        starts = tuple(start for start, _ in named)
+        if any(not math.isfinite(a) for a in starts) or list(starts) != sorted(starts):
+            raise PathError("named segments must start at finite, increasing s")
+        self._named = named
+        self._named_s = starts
         self._max_abs_curvature = float(np.abs(ca).max())
         sagitta = np.abs(arcs.k) * arcs.half**2
         self._reach = float((arcs.half + sagitta).max()) + 1e-9
@@ -585,8 +605,12 @@ class Path:
         smoothing_length: float = 4.0,
         extend: bool = False,
         name: str = "",
+        segment_breaks: Sequence[tuple[int, str]] = (),
     ) -> Path:
-        """A path through points (n, 2) in local ENU metres (see the module docstring)."""
+        """A path through points (n, 2) in local ENU metres (see the module docstring).
+
+        ``segment_breaks``: (index of the input point, name) where each named segment begins.
+        """
         spacing = _positive(spacing, "spacing")
         smoothing_length = _positive(smoothing_length, "smoothing_length", allow_zero=True)
         raw = _as_points(points)
@@ -604,7 +628,16 @@ class Path:
             psi_in, c_in = _circle_tangents(pts[:, 0], pts[:, 1])
             s, x, y, psi, (c,) = _resample_arcs(pts[:, 0], pts[:, 1], psi_in, (c_in,), spacing)
             r = np.gradient(c, s)
-        return cls(x, y, psi, c, r, datum=datum, extend=extend, name=name)
+        named: list[tuple[float, str]] = []
+        if segment_breaks:
+            along = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(raw, axis=0).T))))
+            built = float(np.hypot(np.diff(x), np.diff(y)).sum())
+            scale = built / float(along[-1])
+            for index, label in segment_breaks:
+                if not 0 <= index < len(raw):
+                    raise PathError(f"segment {label!r} starts at point {index}, not on the path")
+                named.append((float(along[index]) * scale, label))
+        return cls(x, y, psi, c, r, datum=datum, extend=extend, name=name, named_segments=named)
 
     @classmethod
     def from_geodetic(
@@ -618,6 +651,7 @@ class Path:
         smoothing_length: float = 4.0,
         extend: bool = False,
         name: str = "",
+        segment_breaks: Sequence[tuple[int, str]] = (),
     ) -> Path:
         """A path through WGS84 points (degrees, optional ellipsoidal heights in m).
 
@@ -647,6 +681,7 @@ class Path:
             smoothing_length=smoothing_length,
             extend=extend,
             name=name,
+            segment_breaks=segment_breaks,
         )
 
     @classmethod
@@ -689,6 +724,7 @@ class Path:
                 self._datum,
                 self._extend,
                 self._name,
+                self._named,
             ),
         )
 
@@ -720,6 +756,20 @@ class Path:
     @property
     def name(self) -> str:
         return self._name
+
+    @property
+    def named_segments(self) -> tuple[tuple[float, str], ...]:
+        """(start s, name) of each named segment, in increasing s; empty when none."""
+        return self._named
+
+    def segment_name_at(self, s: float) -> str | None:
+        """The name of the segment at ``s`` (the last one past the end); None when the path
+        names none there (before the first named segment, or an unnamed stretch)."""
+        starts = self._named_s
+        if not starts:
+            return None
+        i = bisect.bisect_right(starts, s) - 1
+        return (self._named[i][1] or None) if i >= 0 else None
 
     @property
     def max_abs_curvature(self) -> float:
@@ -1014,8 +1064,19 @@ def _rebuild(
     datum: Datum | None,
     extend: bool,
     name: str,
+    named_segments: tuple[tuple[float, str], ...] = (),
 ) -> Path:
-    return Path(x, y, psi, curvature, rate, datum=datum, extend=extend, name=name)
+    return Path(
+        x,
+        y,
+        psi,
+        curvature,
+        rate,
+        datum=datum,
+        extend=extend,
+        name=name,
+        named_segments=named_segments,
+    )
 
 
 def _foot_vec(

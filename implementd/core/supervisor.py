@@ -77,6 +77,8 @@ Fault conditions (:class:`Fault`; thresholds in :class:`SupervisorThresholds`)
     - fix_unsettled: the required quality has not yet held continuously (fresh GNSS, accepted
       quality on every tick) for ``fix_debounce`` (2 s) since it was last lost, or since start.
       A receiver flapping fixed/float along a tree line therefore never becomes READY.
+    - position_jump: a GNSS position landed too far from dead reckoning and was not used; the
+      pose estimate is gone until the next epoch (``position_jump``, set by the connection).
     - heading_uncertain: with ``[heading] source = "motion"``, a heading from motion that is
       not yet usable (less than ``heading.min_distance`` driven since it was acquired, or its
       sigma above ``heading.max_sigma_deg``; :mod:`implementd.core.motion_heading`).
@@ -93,6 +95,31 @@ Fault conditions (:class:`Fault`; thresholds in :class:`SupervisorThresholds`)
       force needs it: ``h5_ok``, :func:`implementd.core.selection.h5_policy`).
     - law_cannot_command: the law reports a reason (kept in ``law_reason``), except the
       low-speed refusal, which the daemon signals with ``law_speed_too_low`` (see above).
+
+Root causes and symptoms (:data:`SYMPTOMS`)
+    Some conditions follow from others by construction: without a pose (no epoch after a
+    position jump, no measured angle once the encoder is stale) there is no projection, so
+    off_path and tool_deviation appear with the cause. :data:`SYMPTOMS` maps every fault to the
+    faults it brings about directly (an immutable table; every fault has a row, tested);
+    :func:`root_faults` keeps the faults of a set that no other fault of the set brings about
+    (through the table's transitive closure, :data:`IMPLIED`). The table::
+
+        gnss_stale         -> fix_unsettled, off_path, tool_deviation
+        position_jump      -> off_path, tool_deviation
+        heading_stale      -> off_path, tool_deviation
+        heading_uncertain  -> off_path, tool_deviation
+        encoder_stale      -> off_path, tool_deviation
+        encoder_invalid    -> off_path, tool_deviation
+        ecu_stale          -> autosteer_unavailable (flags never heard read "not available")
+        can_bus_off        -> encoder_stale, speed_stale, ecu_stale, can_send_failed
+        off_path           -> tool_deviation
+        h5_violated        -> law_cannot_command
+        (every other fault brings nothing about)
+
+    A silent receiver loses positions and headings: gnss_stale and heading_stale are both
+    roots. Every decision, transition and status carries ``roots`` (what CTRL_STATUS reports,
+    the first in :class:`Fault` order) apart from the symptoms; the set of faults, and so what
+    is commanded, is unchanged: a symptom is still a fault.
 
 Units: seconds (monotonic), metres. y and y_T are the signed lateral deviations of O and T
 (conventions.md, "Deviations"); only their magnitudes matter here.
@@ -112,8 +139,10 @@ from implementd.errors import ConfigError
 
 __all__ = [
     "FIX_QUALITY_RANK",
+    "IMPLIED",
     "REQUEST_EVENTS",
     "STEP_EVENTS",
+    "SYMPTOMS",
     "TRANSITIONS",
     "BusState",
     "CommandKind",
@@ -128,7 +157,9 @@ __all__ = [
     "SupervisorThresholds",
     "Transition",
     "describe_faults",
+    "first_root",
     "fix_qualities_at_least",
+    "root_faults",
 ]
 
 
@@ -174,6 +205,7 @@ class Fault(StrEnum):
     GNSS_STALE = "gnss_stale"
     FIX_QUALITY = "fix_quality"
     FIX_UNSETTLED = "fix_unsettled"
+    POSITION_JUMP = "position_jump"
     HEADING_STALE = "heading_stale"
     HEADING_UNCERTAIN = "heading_uncertain"
     ENCODER_STALE = "encoder_stale"
@@ -207,6 +239,10 @@ _FAULT_DESCRIPTIONS: Final[Mapping[Fault, str]] = MappingProxyType(
         Fault.GNSS_STALE: "GNSS position missing or older than its period plus the late margin",
         Fault.FIX_QUALITY: "GNSS fix quality is below the required one",
         Fault.FIX_UNSETTLED: "required fix quality has not yet held for the debounce time",
+        Fault.POSITION_JUMP: (
+            "a GNSS position jumped too far from dead reckoning and was not used: "
+            "no pose until the next epoch"
+        ),
         Fault.HEADING_STALE: "heading missing or stale",
         Fault.HEADING_UNCERTAIN: (
             "heading from motion not usable yet: too little driven since it was acquired, "
@@ -232,6 +268,85 @@ _FAULT_DESCRIPTIONS: Final[Mapping[Fault, str]] = MappingProxyType(
         Fault.LAW_CANNOT_COMMAND: "the control law cannot command",
     }
 )
+
+_POSE: Final = frozenset({Fault.OFF_PATH, Fault.TOOL_DEVIATION})
+
+# Which faults each fault brings about directly (module docstring, "Root causes and symptoms").
+# Every fault has a row (tested), so a new one must be placed in the causal order.
+SYMPTOMS: Final[Mapping[Fault, frozenset[Fault]]] = MappingProxyType(
+    {
+        Fault.CLOCK: frozenset(),
+        # no paired epoch: the debounce restarts, the pose ages out (max_prediction)
+        Fault.GNSS_STALE: frozenset({Fault.FIX_UNSETTLED}) | _POSE,
+        Fault.FIX_QUALITY: frozenset(),
+        Fault.FIX_UNSETTLED: frozenset(),
+        Fault.POSITION_JUMP: _POSE,  # the estimator forgot its epoch: no pose, no projection
+        Fault.HEADING_STALE: _POSE,  # no heading, no epoch
+        Fault.HEADING_UNCERTAIN: _POSE,  # a heading from motion not usable yet, no epoch
+        Fault.ENCODER_STALE: _POSE,  # no measured angle: the controller does not run
+        Fault.ENCODER_INVALID: _POSE,  # an invalid angle is not used: as above
+        Fault.SPEED_STALE: frozenset(),
+        Fault.ECU_STALE: frozenset({Fault.AUTOSTEER_UNAVAILABLE}),  # never heard: not available
+        Fault.ECU_OVERRIDE: frozenset(),
+        Fault.ECU_FAULT: frozenset(),
+        Fault.AUTOSTEER_UNAVAILABLE: frozenset(),
+        Fault.CAN_STATE_UNKNOWN: frozenset(),
+        Fault.CAN_ERROR_PASSIVE: frozenset(),
+        # a bus-off controller neither receives nor sends
+        Fault.CAN_BUS_OFF: frozenset(
+            {Fault.ENCODER_STALE, Fault.SPEED_STALE, Fault.ECU_STALE, Fault.CAN_SEND_FAILED}
+        ),
+        Fault.CAN_SEND_FAILED: frozenset(),
+        Fault.NO_PATH: frozenset(),
+        Fault.PATH_BEFORE_START: frozenset(),
+        Fault.PATH_AFTER_END: frozenset(),
+        Fault.OFF_PATH: frozenset({Fault.TOOL_DEVIATION}),  # no projection of O: none of T
+        Fault.TOOL_DEVIATION: frozenset(),
+        # the laws that need H5 refuse (h5-violated; the singularities H5 excludes)
+        Fault.H5_VIOLATED: frozenset({Fault.LAW_CANNOT_COMMAND}),
+        Fault.LAW_CANNOT_COMMAND: frozenset(),
+    }
+)
+
+
+def _closure(table: Mapping[Fault, frozenset[Fault]]) -> Mapping[Fault, frozenset[Fault]]:
+    out: dict[Fault, frozenset[Fault]] = {}
+    for fault in table:
+        seen: set[Fault] = set()
+        todo = list(table[fault])
+        while todo:
+            found = todo.pop()
+            if found not in seen:
+                seen.add(found)
+                todo.extend(table.get(found, ()))
+        out[fault] = frozenset(seen)
+    return MappingProxyType(out)
+
+
+IMPLIED: Final[Mapping[Fault, frozenset[Fault]]] = _closure(SYMPTOMS)
+"""Every fault a fault brings about, directly or through others (closure of SYMPTOMS)."""
+
+
+def root_faults(faults: frozenset[Fault]) -> frozenset[Fault]:
+    """The faults of ``faults`` that no other fault of the set brings about (:data:`IMPLIED`)."""
+    if len(faults) < 2:
+        return faults
+    implied: set[Fault] = set()
+    for fault in faults:
+        implied |= IMPLIED[fault]
+    return faults - implied if implied & faults else faults
+
+
+def first_root(faults: frozenset[Fault]) -> Fault | None:
+    """The first root fault in :class:`Fault` order (what CTRL_STATUS reports), or None."""
+    if not faults:
+        return None
+    roots = root_faults(faults)
+    for fault in Fault:
+        if fault in roots:
+            return fault
+    return None  # pragma: no cover - a non-empty set always has a root (the table is acyclic)
+
 
 # GGA fix quality ranking (higher is better); qualities absent here never count.
 FIX_QUALITY_RANK: Final[Mapping[int, int]] = MappingProxyType({4: 4, 5: 3, 2: 2, 1: 1})
@@ -350,6 +465,8 @@ class SupervisorInputs:
     # [heading] source = "motion": the filter has a heading but it is not usable (ACQUIRING,
     # UNCERTAIN); a STALE one gives no heading at all, which is heading_stale
     heading_uncertain: bool = False
+    # the last GNSS position jumped from dead reckoning and no epoch has been paired since
+    position_jump: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -362,6 +479,11 @@ class Transition:
     reason: str
     at: float
     faults: frozenset[Fault]
+
+    @property
+    def roots(self) -> frozenset[Fault]:
+        """The root causes among ``faults`` (the others are their symptoms)."""
+        return root_faults(self.faults)
 
 
 @dataclass(frozen=True, slots=True)
@@ -385,6 +507,11 @@ class SupervisorDecision:
     def enabled(self) -> bool:
         """True when the daemon sends an enabled set-point (LAW or HOLD)."""
         return self.command is not CommandKind.DISABLED
+
+    @property
+    def roots(self) -> frozenset[Fault]:
+        """The root causes among ``faults`` (the others are their symptoms)."""
+        return root_faults(self.faults)
 
     @property
     def reasons(self) -> tuple[str, ...]:
@@ -611,6 +738,8 @@ class Supervisor:
             add(Fault.FIX_QUALITY)
         elif self._fix_good_since is None or t - self._fix_good_since < th.fix_debounce:
             add(Fault.FIX_UNSETTLED)
+        if x.position_jump:
+            add(Fault.POSITION_JUMP)
         if not _fresh(x.heading_at, t, th.heading_max_age, tol):
             add(Fault.HEADING_STALE)
         if x.heading_uncertain:
@@ -666,7 +795,10 @@ class Supervisor:
 
     def _step_reason(self, event: Event, mode: Mode, faults: frozenset[Fault]) -> str:
         if event is Event.UNHEALTHY:
-            text = f"fault condition: {_names(faults)}"
+            roots = root_faults(faults)
+            text = f"fault condition: {_names(roots)}"
+            if roots != faults:
+                text += f" (symptoms: {_names(faults - roots)})"
             if Fault.LAW_CANNOT_COMMAND in faults:
                 text += f" (law: {self._law_reason or 'no reason given'})"
             return text

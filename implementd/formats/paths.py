@@ -50,6 +50,8 @@ _H_NAMES = {"height", "h", "alt", "altitude", "height_m"}
 _X_NAMES = {"x", "east", "e", "x_m", "east_m"}
 _Y_NAMES = {"y", "north", "n", "y_m", "north_m"}
 _DATUM_RE = re.compile(r"^#\s*datum\s*:(.*)$", re.IGNORECASE)
+_SEGMENT_COLUMN = "segment"
+MAX_SEGMENT_NAME = 64
 
 
 DEFAULT_MAX_POINTS: Final = 2_000_000
@@ -235,6 +237,9 @@ def _load_csv(
     values = array("d")
     rows = 0
     lineno = 0
+    i_segment: int | None = None
+    breaks: list[tuple[int, str]] = []  # (row, name) where a segment name begins
+    segment = ""
     for lineno, raw in enumerate(io.StringIO(text, newline=None), start=1):
         line = raw.strip()
         if not line:
@@ -251,10 +256,24 @@ def _load_csv(
             continue
         fields = line.split(",")
         if cols is None:
-            geodetic, cols = _csv_columns([f.strip().lower() for f in fields], lineno)
+            header = [f.strip().lower() for f in fields]
+            geodetic, cols = _csv_columns(header, lineno)
+            if header.count(_SEGMENT_COLUMN) > 1:
+                raise PathError(f"line {lineno}: header names 'segment' more than once")
+            i_segment = header.index(_SEGMENT_COLUMN) if _SEGMENT_COLUMN in header else None
             continue
         if rows == bounds.max_points:
             bounds.check_points(rows + 1, f"line {lineno}")
+        if i_segment is not None:
+            label = fields[i_segment].strip() if i_segment < len(fields) else ""
+            if label != segment or not breaks:
+                if len(label) > MAX_SEGMENT_NAME or not label.isprintable():
+                    raise PathError(
+                        f"line {lineno}: segment name must be printable, at most "
+                        f"{MAX_SEGMENT_NAME} characters: {label[:80]!r}"
+                    )
+                breaks.append((rows, label))
+                segment = label
         for cname, ci in cols:
             field = fields[ci].strip() if ci < len(fields) else ""
             if not field:
@@ -291,6 +310,7 @@ def _load_csv(
             spacing=spacing,
             smoothing_length=smoothing_length,
             name=name,
+            segment_breaks=breaks,
         )
     points = table
     frame = file_datum
@@ -299,7 +319,12 @@ def _load_csv(
             points = _reframe_enu(points, file_datum, datum)
         frame = datum
     return Path.from_enu(
-        points, datum=frame, spacing=spacing, smoothing_length=smoothing_length, name=name
+        points,
+        datum=frame,
+        spacing=spacing,
+        smoothing_length=smoothing_length,
+        name=name,
+        segment_breaks=breaks,
     )
 
 

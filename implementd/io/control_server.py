@@ -140,7 +140,7 @@ class _CrowdLog:
 class LineHandler(Protocol):
     def handle_line(self, line: bytes, now: float) -> bytes | Pending: ...
 
-    def complete(self, pending: Pending, outcome: Outcome, now: float) -> bytes: ...
+    def complete(self, pending: Pending, outcome: Outcome, now: float) -> bytes | Pending: ...
 
 
 class EffectExecutor(Protocol):
@@ -463,7 +463,9 @@ class ControlServer:
             outcome=type(outcome).__name__,
             seconds=round(self.clock() - began, 3),
         )
-        return self.handler.complete(pending, outcome, self.clock())
+        reply = self.handler.complete(pending, outcome, self.clock())
+        # an installed path is then saved: one more effect before the reply
+        return reply if isinstance(reply, bytes) else await self._complete(reply)
 
     async def _send(self, writer: asyncio.StreamWriter, data: bytes) -> None:
         if writer.is_closing():

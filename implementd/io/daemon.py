@@ -59,14 +59,14 @@ from implementd.io.can_io import LOG_SUMMARY_INTERVAL, CanLink, CanSettings
 from implementd.io.control_server import ControlServer, ControlServerSettings
 from implementd.io.dbc_file import load_protocol
 from implementd.io.effects import EffectRunner
-from implementd.io.files import load_configured_path
+from implementd.io.files import load_configured_path, load_configured_path_and_digest
 from implementd.io.reload import plan_reload, read_for_reload
 from implementd.io.sd_notify import SdNotifier
 from implementd.io.serial_gnss import GnssSerialSource, SerialSettings
 from implementd.io.state_file import StateStore
 from implementd.io.telemetry_writer import TelemetryTap, TelemetryWriter
 from implementd.protocol.can import CanProtocol, DbcVehicle
-from implementd.protocol.control import ControlHandler
+from implementd.protocol.control import ControlHandler, LoadPath
 
 _LATENESS_WINDOW = 4096
 
@@ -163,7 +163,7 @@ class Daemon:
         # Path loads (in a child process) and state writes requested over the socket run off
         # the loop.
         self.effects = EffectRunner(
-            load_path=functools.partial(load_configured_path, settings=config.path),
+            load_path=functools.partial(load_configured_path_and_digest, settings=config.path),
             state_store=store,
             isolate=True,
         )
@@ -172,6 +172,9 @@ class Daemon:
         self.log.info(
             "state_restored" if outcome.applied else "state_not_restored", message=outcome.message
         )
+        # The saved path is reloaded off the loop once it runs (run(): _restore_path).
+        self._path_reload = outcome.reload
+        self._restore_task: asyncio.Task[None] | None = None
         socket_path = config.control_socket.socket
         self.control_server: ControlServer | None = (
             ControlServer(
@@ -357,6 +360,10 @@ class Daemon:
             asyncio.create_task(self._summary_loop(), name="summary"),
             asyncio.create_task(self._can_recovery_loop(), name="can-recovery"),
         ]
+        if self._path_reload is not None:
+            self._restore_task = asyncio.create_task(
+                self._restore_path(self._path_reload), name="path-restore"
+            )
         if self.telemetry is not None:
             # Cancelled by _shutdown() after the let-go frames: it then writes what is queued.
             self._tasks.append(asyncio.create_task(self.telemetry.run(), name="telemetry"))
@@ -409,7 +416,10 @@ class Daemon:
             for frame in self.core.let_go(self.clock()):
                 self.can.send(frame)
             await asyncio.sleep(1.0 / self.config.control.rate)
-        tasks = [*self._tasks, *([self._reload_task] if self._reload_task is not None else [])]
+        tasks = [
+            *self._tasks,
+            *(task for task in (self._reload_task, self._restore_task) if task is not None),
+        ]
         for task in tasks:
             task.cancel()
         for task in tasks:
@@ -420,6 +430,13 @@ class Daemon:
         self.gnss.close()
         await self.can.close()
         self.log.info("daemon_stopped", **self.stats.summary())
+
+    async def _restore_path(self, effect: LoadPath) -> None:
+        """Reload the state file's path off the loop; install it only if unchanged (one line)."""
+        outcome = await self.effects.run(effect)
+        result = self.control.restore_path(outcome)
+        log = self.log.info if result.applied else self.log.warning
+        log("path_restored" if result.applied else "path_not_restored", message=result.message)
 
     async def _control_loop(self) -> None:
         loop = asyncio.get_running_loop()
@@ -454,6 +471,7 @@ class Daemon:
                     trigger=transition.event.value,
                     reason=transition.reason,
                     faults=sorted(fault.value for fault in transition.faults),
+                    root_faults=sorted(fault.value for fault in transition.roots),
                 )
             if snapshot.transitions:
                 self.notifier.status(self._status_text())

@@ -127,14 +127,15 @@ class Lane:
 
 
 class EffectRunner:
-    """Runs effects on their lanes: ``load_path`` reads a file into a path (the daemon binds
-    spacing, smoothing and the size bound), ``state_store`` writes the state file (None: a
-    :class:`PersistState` fails, saying there is no state file)."""
+    """Runs effects on their lanes: ``load_path`` reads a file into a path, or a path and its
+    content hash (the daemon binds spacing, smoothing and the size bound), ``state_store``
+    writes the state file (None: a :class:`PersistState` fails, saying there is no state
+    file)."""
 
     def __init__(
         self,
         *,
-        load_path: Callable[[str], Path],
+        load_path: Callable[[str], Path | tuple[Path, str]],
         state_store: StateStore | None,
         isolate: bool = False,
     ) -> None:
@@ -236,10 +237,17 @@ def _one_line(text: str) -> str:
     return " ".join(text.split())[:_MAX_MESSAGE]
 
 
-def load_outcome(load: Callable[[str], Path], file: str) -> PathLoaded | EffectFailed:
-    """Run a path loader; every failure becomes one line (a loader bug included)."""
+def load_outcome(
+    load: Callable[[str], Path | tuple[Path, str]], file: str
+) -> PathLoaded | EffectFailed:
+    """Run a path loader (a path, or a path and the SHA-256 of the bytes it was parsed from:
+    :func:`implementd.io.files.load_path_and_digest`); every failure becomes one line (a loader
+    bug included)."""
     try:
-        return PathLoaded(load(file))
+        loaded = load(file)
+        if isinstance(loaded, tuple):
+            return PathLoaded(*loaded)
+        return PathLoaded(loaded)
     except (ImplementdError, OSError, ValueError) as err:
         return EffectFailed(_one_line(str(err)))
     except MemoryError:

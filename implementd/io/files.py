@@ -20,11 +20,12 @@ file's place and, without ``force``, a file that exists. Both raise
 
 from __future__ import annotations
 
+import hashlib
 import os
 import pathlib
 import stat
 import tempfile
-from typing import TYPE_CHECKING, Final
+from typing import TYPE_CHECKING, Final, TypedDict, Unpack
 
 from implementd.core.geodesy import Datum
 from implementd.core.path import Path
@@ -36,8 +37,11 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DEFAULT_MAX_PATH_BYTES",
+    "PathLoadOptions",
     "load_configured_path",
+    "load_configured_path_and_digest",
     "load_path",
+    "load_path_and_digest",
     "prepare_output_dir",
     "prepare_output_file",
     "read_bounded",
@@ -108,23 +112,37 @@ def read_bounded(file: str | os.PathLike[str], *, max_bytes: int, what: str = "f
     return b"".join(chunks)
 
 
-def load_path(
-    file: str | os.PathLike[str],
-    *,
-    spacing: float = 0.1,
-    smoothing_length: float = 4.0,
-    datum: Datum | None = None,
-    max_bytes: int = DEFAULT_MAX_PATH_BYTES,
-    bounds: PathBounds | None = None,
-) -> Path:
+class PathLoadOptions(TypedDict, total=False):
+    """How :func:`load_path` builds the path: ``spacing`` (m, default 0.1),
+    ``smoothing_length`` (m, default 4.0), ``datum`` (the frame wanted, docs/paths.md "Datum"),
+    ``max_bytes`` (the size bound, default :data:`DEFAULT_MAX_PATH_BYTES`) and ``bounds``
+    (points, length; default :class:`~implementd.formats.paths.PathBounds`)."""
+
+    spacing: float
+    smoothing_length: float
+    datum: Datum | None
+    max_bytes: int
+    bounds: PathBounds | None
+
+
+def load_path(file: str | os.PathLike[str], **options: Unpack[PathLoadOptions]) -> Path:
     """Read and parse a path file (CSV, GeoJSON or AB-line TOML, docs/paths.md).
 
     Blocks on the disk and on the smoothing (seconds for 10^6 points): not for an event loop.
     Every error is a :class:`~implementd.errors.PathError` whose message starts with the file.
-    ``bounds`` (points, length; default :class:`~implementd.formats.paths.PathBounds`) are
-    checked while the file is parsed, before the smoothing that costs time and memory.
+    The ``bounds`` are checked while the file is parsed, before the smoothing that costs time
+    and memory.
     """
+    return load_path_and_digest(file, **options)[0]
+
+
+def load_path_and_digest(
+    file: str | os.PathLike[str], **options: Unpack[PathLoadOptions]
+) -> tuple[Path, str]:
+    """:func:`load_path`, and the SHA-256 (hex) of the very bytes the path was parsed from
+    (what the state file records, so that a restart reloads the same path or none)."""
     name = os.fspath(file)
+    max_bytes = options.get("max_bytes", DEFAULT_MAX_PATH_BYTES)
     try:
         # The kind first: a directory is "a directory", not "an unknown file type".
         _check(name, os.stat(name), max_bytes, "path file")
@@ -137,28 +155,39 @@ def load_path(
     data = read_bounded(name, max_bytes=max_bytes, what="path file")
     stem = pathlib.PurePath(name).stem
     try:
-        return parse_path(
+        path = parse_path(
             data,
             fmt,
             name=stem,
-            spacing=spacing,
-            smoothing_length=smoothing_length,
-            datum=datum,
-            bounds=bounds,
+            spacing=options.get("spacing", 0.1),
+            smoothing_length=options.get("smoothing_length", 4.0),
+            datum=options.get("datum"),
+            bounds=options.get("bounds"),
         )
     except PathError as err:
         raise PathError(f"{name}: {err}") from err
+    return path, hashlib.sha256(data).hexdigest()
 
 
-def load_configured_path(file: str | os.PathLike[str], settings: PathConfig) -> Path:
-    """:func:`load_path` with the ``[path]`` settings (spacing, smoothing, every bound)."""
-    return load_path(
-        file,
+def _configured(settings: PathConfig) -> PathLoadOptions:
+    return PathLoadOptions(
         spacing=settings.spacing,
         smoothing_length=settings.smoothing_length,
         max_bytes=settings.max_file_bytes,
         bounds=PathBounds(max_points=settings.max_points, max_length=settings.max_length),
     )
+
+
+def load_configured_path(file: str | os.PathLike[str], settings: PathConfig) -> Path:
+    """:func:`load_path` with the ``[path]`` settings (spacing, smoothing, every bound)."""
+    return load_path(file, **_configured(settings))
+
+
+def load_configured_path_and_digest(
+    file: str | os.PathLike[str], settings: PathConfig
+) -> tuple[Path, str]:
+    """:func:`load_configured_path` and the content hash (:func:`load_path_and_digest`)."""
+    return load_path_and_digest(file, **_configured(settings))
 
 
 def _not_a_directory(directory: pathlib.Path) -> pathlib.Path | None:

@@ -65,7 +65,7 @@ from structlog.typing import FilteringBoundLogger
 from implementd.core.connection import Snapshot
 from implementd.core.controller import ControlSettings
 from implementd.core.path import Path as TrackPath
-from implementd.core.supervisor import Fault
+from implementd.core.supervisor import Fault, first_root
 from implementd.errors import ConfigError
 from implementd.formats.audit import LAW_HEADER, LawColumns, path_fields, settings_fields
 from implementd.formats.telemetry import TELEMETRY_HEADER, TelemetryRow, meta_path
@@ -105,11 +105,9 @@ _NO_LAW_COLUMNS = "," * (len(LAW_HEADER) - 1)
 
 
 def first_fault(faults: frozenset[Fault]) -> str:
-    """The first active fault in :class:`Fault` order (as CTRL_STATUS reports it), or ""."""
-    for candidate in Fault:
-        if candidate in faults:
-            return candidate.value
-    return ""
+    """The first root fault in :class:`Fault` order (as CTRL_STATUS reports it), or ""."""
+    root = first_root(faults)
+    return "" if root is None else root.value
 
 
 def _number(value: float | None) -> float:
@@ -127,12 +125,13 @@ def row_from_snapshot(
 
     ``t = snap.at - t0`` (monotonic seconds). Unknown numbers are NaN in the row (written as
     empty fields by :func:`format_line`); optional ones (``tool_err``, ``delta_cmd``) are None.
-    ``tool_err`` is the snapshot's y_T (the one the supervisor and CTRL_STATUS use).
+    ``tool_err`` is the snapshot's y_T (the one the supervisor and CTRL_STATUS use);
+    ``segment`` the path's segment name at s (``snap.segment``) unless one is given.
     """
     row = TelemetryRow(
         t=snap.at - t0,
         s=_number(snap.s),
-        segment=segment,
+        segment=segment or snap.segment or "",
         x=_number(snap.x),
         y=_number(snap.y),
         psi=_number(snap.yaw),

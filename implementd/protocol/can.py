@@ -143,6 +143,7 @@ class FaultCode(IntEnum):
     H5_VIOLATED = 22
     LAW_CANNOT_COMMAND = 23
     HEADING_UNCERTAIN = 24
+    POSITION_JUMP = 25
     INTERNAL = 255
 
 
@@ -172,6 +173,7 @@ FAULT_CODE: Final[Mapping[Fault, FaultCode]] = MappingProxyType(
         Fault.GNSS_STALE: FaultCode.GNSS_STALE,
         Fault.FIX_QUALITY: FaultCode.FIX_QUALITY,
         Fault.FIX_UNSETTLED: FaultCode.FIX_UNSETTLED,
+        Fault.POSITION_JUMP: FaultCode.POSITION_JUMP,
         Fault.HEADING_STALE: FaultCode.HEADING_STALE,
         Fault.HEADING_UNCERTAIN: FaultCode.HEADING_UNCERTAIN,
         Fault.ENCODER_STALE: FaultCode.ENCODER_STALE,

@@ -51,10 +51,10 @@ from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawNa
 from implementd.core.path import Path
 from implementd.core.selection import H5Policy, check_law, h5_policy, tightest
 from implementd.core.stability import settling_distance
-from implementd.core.supervisor import Fault, Mode
+from implementd.core.supervisor import IMPLIED, Fault, Mode, root_faults
 from implementd.errors import ConfigError, ImplementdError, UnstableSettingsError
 from implementd.formats.presets import MAX_DESCRIPTION, valid_preset_name
-from implementd.formats.state import PersistedState
+from implementd.formats.state import PathRecord, PersistedState
 
 __all__ = [
     "MAX_LINE_BYTES",
@@ -136,9 +136,11 @@ Effect = LoadPath | PersistState
 
 @dataclass(frozen=True, slots=True)
 class PathLoaded:
-    """A :class:`LoadPath` succeeded."""
+    """A :class:`LoadPath` succeeded; ``sha256`` is that of the bytes parsed (None: the
+    loader did not say, and the path is then not recorded in the state file)."""
 
     path: Path
+    sha256: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,10 +180,14 @@ class _Deferred:
 
 @dataclass(frozen=True, slots=True)
 class RestoreOutcome:
-    """What :meth:`ControlHandler.restore` did at start-up, for the daemon's log."""
+    """What :meth:`ControlHandler.restore` did at start-up, for the daemon's log.
+
+    ``reload``: the state file names a path; the daemon runs this effect off the loop and hands
+    the outcome to :meth:`ControlHandler.restore_path`."""
 
     applied: bool
     message: str
+    reload: LoadPath | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -406,6 +412,24 @@ def _h5_rejection(h5: H5Policy, hint: str = "") -> _RejectedError:
     )
 
 
+def _faults_view(faults: frozenset[Fault]) -> dict[str, object]:
+    """``faults`` in Fault order, each root or the symptom of which roots, and the roots."""
+    roots = root_faults(faults)
+    ordered = [fault for fault in Fault if fault in faults]
+    return {
+        "faults": [
+            {
+                "name": fault.value,
+                "description": fault.description,
+                "root": fault in roots,
+                "symptom_of": [r.value for r in ordered if r in roots and fault in IMPLIED[r]],
+            }
+            for fault in ordered
+        ],
+        "root_faults": [fault.value for fault in ordered if fault in roots],
+    }
+
+
 def _path_view(core: Connection) -> dict[str, object] | None:
     controller = core.controller
     if controller is None:
@@ -459,6 +483,8 @@ class ControlHandler:
         self.counters: Counter[str] = Counter()
         self._state_problem: str | None = None
         self._loading: str | None = None
+        self._path_record: PathRecord | None = None  # the installed path, as saved
+        self._restoring: PathRecord | None = None  # the saved path being reloaded at start
         self._commands: dict[str, Callable[[_Fields, float], dict[str, object] | _Deferred]] = {
             "status": self._status,
             "engage": self._engage,
@@ -515,16 +541,22 @@ class ControlHandler:
         except Exception as err:  # the socket must survive any bug behind it
             return self._internal(request_id, cmd, err)
 
-    def complete(self, pending: Pending, outcome: Outcome, now: float) -> bytes:
+    def complete(self, pending: Pending, outcome: Outcome, now: float) -> bytes | Pending:
         """The reply to a :class:`Pending` request once its effect has run (call it on the
-        loop, between ticks: a loaded path is installed here). Never raises."""
+        loop, between ticks: a loaded path is installed here), or one more :class:`Pending`
+        (an installed path is then saved to the state file: a :class:`PersistState`). Never
+        raises."""
         request_id, cmd = pending.request_id, pending.cmd
         try:
             effect = pending.effect
             if isinstance(effect, LoadPath):
                 if self._loading == effect.file:
                     self._loading = None
-                result = self._path_loaded(outcome)
+                loaded = self._path_loaded(outcome, effect.file)
+                if isinstance(loaded, _Deferred):
+                    self.counters["effects"] += 1
+                    return Pending(loaded.effect, request_id, cmd, loaded.result)
+                result = loaded
             else:
                 result = {**pending.result, **self._persisted(outcome)}
             return self._success(request_id, cmd, result)
@@ -581,6 +613,17 @@ class ControlHandler:
         if state is None:
             self._state_problem = problem
             return RestoreOutcome(False, problem or f"no saved state in {self.state_file}")
+        reload: LoadPath | None = None
+        path_note = ""
+        if state.path is not None:
+            # The operator's last path, or none: never the configured one in its place.
+            if self.core.controller is not None:
+                self.core.unload_path()
+                path_note = "; the configured path is not used"
+            self._restoring = state.path
+            self._loading = state.path.file
+            reload = LoadPath(state.path.file)
+            path_note = f"; reloading path {state.path.file}{path_note}"
         current = self.core.settings
         candidate = replace(current, law=state.law, gains=state.gains, implement=state.implement)
         message = (
@@ -606,7 +649,36 @@ class ControlHandler:
                 f"{self.state_file} are refused: {refusal.message}",
             )
         self.core.apply_settings(candidate)
-        return RestoreOutcome(True, message)
+        return RestoreOutcome(True, message + path_note, reload)
+
+    def restore_path(self, outcome: Outcome) -> RestoreOutcome:
+        """Install the path the state file names, once reloaded (:attr:`RestoreOutcome.reload`),
+        if its content still has the recorded SHA-256 and it passes the checks of ``path``;
+        otherwise no path is installed and the message says why (call it on the loop)."""
+        record = self._restoring
+        if record is None:
+            return RestoreOutcome(False, "no saved path is being restored")
+        self._restoring = None
+        if self._loading == record.file:
+            self._loading = None
+        not_restored = f"path {record.file} not restored, no path loaded (ctl path to load one)"
+        if isinstance(outcome, PathLoaded) and outcome.sha256 != record.sha256:
+            now = "unknown" if outcome.sha256 is None else outcome.sha256[:12]
+            return RestoreOutcome(
+                False,
+                f"{not_restored}: its content changed since it was loaded (sha256 "
+                f"{now}..., saved {record.sha256[:12]}...)",
+            )
+        try:
+            view = self._install(outcome)
+        except _RejectedError as rejected:
+            return RestoreOutcome(False, f"{not_restored}: {rejected.message}")
+        self._path_record = record
+        return RestoreOutcome(
+            True,
+            f"restored path {view['name']} ({view['length']:.1f} m) from {record.file} "
+            f"(sha256 {record.sha256[:12]}... as saved)",
+        )
 
     # -- parsing ------------------------------------------------------------------------------
 
@@ -681,10 +753,7 @@ class ControlHandler:
         counters = core.counters()
         return {
             "mode": core.mode.value,
-            "faults": [
-                {"name": name, "description": Fault(name).description}
-                for name in flat.get("faults", [])
-            ],
+            **_faults_view(snap.faults if snap is not None else frozenset()),
             "law_reason": flat.get("law_reason"),
             "fix_quality": flat.get("fix_quality"),
             "deviation": deviation,
@@ -702,6 +771,7 @@ class ControlHandler:
             "state": {
                 "file": self.state_file,
                 "problem": self._state_problem,
+                "path_file": None if self._path_record is None else self._path_record.file,
             },
         }
 
@@ -958,7 +1028,15 @@ class ControlHandler:
         self._loading = file
         return _Deferred(LoadPath(file), {})
 
-    def _path_loaded(self, outcome: Outcome) -> dict[str, object]:
+    def _path_loaded(self, outcome: Outcome, file: str) -> dict[str, object] | _Deferred:
+        """Install the loaded path (:meth:`_install`), then save it with the settings."""
+        view = self._install(outcome)
+        assert isinstance(outcome, PathLoaded)  # _install refuses anything else
+        digest = outcome.sha256
+        self._path_record = PathRecord(file, digest) if digest is not None else None
+        return self._persist(self.core.settings, {"path": view})
+
+    def _install(self, outcome: Outcome) -> dict[str, Any]:
         """Check the loaded path against the state now (between ticks), then install it."""
         if isinstance(outcome, EffectFailed):
             raise _RejectedError(ErrorCode.PATH_INVALID, outcome.message[:500])
@@ -985,7 +1063,9 @@ class ControlHandler:
             self.core.load_path(path)
         except ImplementdError as err:  # pragma: no cover - the datum was checked above
             raise _RejectedError(ErrorCode.PATH_INVALID, str(err)) from None
-        return {"path": _path_view(self.core)}
+        view = _path_view(self.core)
+        assert view is not None  # a path was just installed
+        return view
 
     # -- validation ---------------------------------------------------------------------------
 
@@ -1020,7 +1100,12 @@ class ControlHandler:
         """The reply to an installed change: after a PersistState effect when there is a file."""
         if self.state_file is None:
             return {**result, "persisted": False}
-        state = PersistedState(law=settings.law, gains=settings.gains, implement=settings.implement)
+        state = PersistedState(
+            law=settings.law,
+            gains=settings.gains,
+            implement=settings.implement,
+            path=self._path_record,
+        )
         return _Deferred(PersistState(state), result)
 
     def _persisted(self, outcome: Outcome) -> dict[str, object]:

@@ -35,13 +35,21 @@ REPO_ROOT = FilePath(__file__).resolve().parents[2]
 
 
 def write_path_csv(path: Path, file: FilePath, datum: Datum) -> None:
-    """The path's resampled points as a local-ENU path CSV (``x,y`` with a datum line)."""
+    """The path's resampled points as a local-ENU path CSV (``x,y`` with a datum line, and a
+    ``segment`` column when the path names its segments, as a scenario's does)."""
     lines = [
         f"# datum: {datum.latitude_deg:.9f}, {datum.longitude_deg:.9f}, {datum.height_m:.3f}",
         f"# {path.name or 'path'}: written by implementd for the live simulator",
-        "x,y",
     ]
-    lines += [f"{x:.7f},{y:.7f}" for x, y in zip(path.x, path.y, strict=True)]
+    if path.named_segments:
+        lines.append("x,y,segment")
+        lines += [
+            f"{x:.7f},{y:.7f},{path.segment_name_at(float(s)) or ''}"
+            for x, y, s in zip(path.x, path.y, path.s, strict=True)
+        ]
+    else:
+        lines.append("x,y")
+        lines += [f"{x:.7f},{y:.7f}" for x, y in zip(path.x, path.y, strict=True)]
     file.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 

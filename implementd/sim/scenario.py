@@ -40,6 +40,7 @@ from implementd.core.sliding import SlidingObserverConfig
 from implementd.core.stability import DEFAULT_MIN_DAMPING
 from implementd.errors import ConfigError, ScenarioError
 from implementd.formats.config import ControlConfig, parse_sliding
+from implementd.formats.paths import MAX_SEGMENT_NAME
 from implementd.formats.tomlread import Table, load_toml
 from implementd.io.files import load_path
 from implementd.sim.dynamic import BUILTIN_GRIPS, DynamicParameters, Grip
@@ -287,6 +288,19 @@ def build_segments(
     return np.asarray(points, dtype=float), tuple(segments)
 
 
+def _segment_breaks(points: np.ndarray, segments: tuple[Segment, ...]) -> list[tuple[int, str]]:
+    """(index of the input point where each segment begins, its name), for the path's names."""
+    along = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))))
+    total = segments[-1].end if segments else 0.0
+    if total <= 0.0:
+        return []
+    scale = float(along[-1]) / total  # chords of arcs are a little shorter than their arcs
+    return [
+        (min(int(np.searchsorted(along, seg.start * scale - 1e-9)), len(points) - 1), seg.name)
+        for seg in segments
+    ]
+
+
 def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
     """Read and validate a scenario TOML file; ``check_runs`` False leaves :func:`check_run` to
     the caller (``implementd sim`` checks the runs its options make instead)."""
@@ -321,7 +335,13 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
             specs.append(spec)
             table.finish()
         points, segments = build_segments(specs, spacing)
-        path = Path.from_enu(points, spacing=spacing, smoothing_length=smoothing, name=name)
+        path = Path.from_enu(
+            points,
+            spacing=spacing,
+            smoothing_length=smoothing,
+            name=name,
+            segment_breaks=_segment_breaks(points, segments),
+        )
     path_table.finish()
 
     vt = root.table("vehicle")
@@ -462,6 +482,11 @@ def _read_segment(
     table: Table, previous: float, origin: FilePath, grips: Mapping[str, Grip]
 ) -> SegmentSpec:
     seg_name = table.string("name")
+    if "," in seg_name or not seg_name.isprintable() or len(seg_name) > MAX_SEGMENT_NAME:
+        # the name goes into the telemetry's and the live daemon's path CSV ``segment`` column
+        raise table.fail(
+            "name", f"printable, no ',', at most {MAX_SEGMENT_NAME} characters: {seg_name!r}"
+        )
     kind = table.string("kind", choices=SEGMENT_KINDS)
     speed = table.number("speed", low=0.05, high=15.0, unit="m/s") if "speed" in table else None
     grip = table.string("grip", choices=tuple(grips)) if "grip" in table else None
