@@ -120,8 +120,7 @@ def test_a_changed_path_file_leaves_the_restarted_daemon_without_a_path(
     tmp_path: FilePath,
 ) -> None:
     state, row = _first_run_loads(tmp_path)
-    text = row.read_text()
-    row.write_text(text.replace("x,y\n", "x,y\n# edited after it was loaded\n"))
+    row.write_text(row.read_text() + "# edited after it was loaded\n")
     session = _session(tmp_path / "run2", state)
 
     async def body(session: LiveSession) -> None:
