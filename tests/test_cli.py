@@ -83,12 +83,15 @@ def test_sim_prints_the_table_and_writes_one_csv_per_run(
 ) -> None:
     out = tmp_path / "runs" / "tele.csv"
     code, stdout, stderr = run_main(["sim", str(scenario_file), "--out", str(out)], capsys)
-    assert code == 0
+    # classical regulates O onto the line, so y_T goes to Ty = -0.5 m: past the daemon's
+    # max_tool_error (0.5 m) the supervisor disengages, and the run FAILs (exit 1)
+    assert code == 1
     assert stderr == ""
     lines = stdout.splitlines()
     assert lines[0] == "scenario cli-short: 20 m straight at 2 m/s"
     assert lines[1].split() == ["law", "Ts", "Ty", "median", "p95", "max", "end", "hold-ticks"]
-    assert lines[-1].startswith("|y_T| in metres")
+    assert lines[-2].startswith("|y_T| in metres")
+    assert lines[-1] == "FAIL: 1 of 2 runs (judged as the daemon would)"
 
     scenario = load_scenario(scenario_file)
     for run in scenario.runs:
@@ -100,7 +103,8 @@ def test_sim_prints_the_table_and_writes_one_csv_per_run(
         assert [float(v) for v in fields[3:6]] == pytest.approx(
             [stats.median, stats.p95, stats.max], abs=5e-4
         )
-        assert fields[6] == "ok"
+        assert fields[6] == ("ok" if run.law is LawName.BACKSTEPPING else "FAIL")
+        assert result.passed is (run.law is LawName.BACKSTEPPING)
         assert int(fields[7]) == result.cannot_command_ticks
 
         file = out.with_name(f"tele-{run.law.value}-ts-2.50-ty-0.50.csv")
@@ -281,7 +285,9 @@ def test_report_writes_the_figures(
     scenario_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "tele.csv"
-    assert main(["sim", str(scenario_file), "--out", str(out)]) == 0
+    assert (
+        main(["sim", str(scenario_file), "--out", str(out)]) == 1
+    )  # classical FAILs (y_T -> Ty), the CSVs are written all the same
     front = tmp_path / "front.csv"
     assert (
         main(

@@ -4,6 +4,7 @@ integration, and the reproduction's tables and checks (small fields here, the re
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ from implementd.sim.experiments import (
     reproduce,
     run_scenario,
 )
+from implementd.sim.judge import Failure
 from implementd.sim.offline import error_stats, settling_distance, stats_by_segment, tool_errors
 
 REPO = Path(__file__).resolve().parents[1]
@@ -205,6 +207,8 @@ SMALL = {
     + _FIELD_PATH
     + _COMMON.format(seed=1)
     + "\n[start]\ns = 3.0\ntool_offset = 0.0\n"
+    # as config/scenarios/paper-field.toml; at 3 m/s in R 8 m backstepping takes O 1.01 m off
+    + "\n[supervisor]\nmax_tool_error = 1.0\ncapture_distance = 2.0\n"
     + '\n[implement]\nts = -2.5\nty = -0.5\nname = "rear-weeder"\n'
     + _RUNS,
     "convergence.toml": 'name = "small-convergence"\n'
@@ -212,11 +216,13 @@ SMALL = {
     + '\n[[path.segments]]\nname = "L1"\nkind = "straight"\nlength = 40.0\n'
     + _COMMON.format(seed=2)
     + "\n[start]\ns = 3.0\ntool_offset = 1.0\n"
+    + "\n[supervisor]\nmax_tool_error = 1.5\ncapture_distance = 2.0\n"  # as convergence.toml
     + _RUNS,
     "ts-sweep.toml": 'name = "small-sweep"\n'
     + _FIELD_PATH
     + _COMMON.format(seed=3)
     + "\n[start]\ns = 3.0\ntool_offset = 0.0\n"
+    + "\n[supervisor]\nmax_tool_error = 1.0\n"
     + '\n[sweep]\nts = [-2.0, -1.0, 0.0, 1.0, 2.0]\nty = -0.5\nlaws = ["backstepping"]\n',
 }
 
@@ -238,7 +244,9 @@ def test_reproduction_runs_every_scenario(small: Reproduction) -> None:
     assert [r.run.law for r in small.field_runs] == PAPER_LAWS
     assert [r.run.law for r in small.convergence_runs] == PAPER_LAWS
     assert [r.run.implement.ts for r in small.sweep_runs] == [-2.0, -1.0, 0.0, 1.0, 2.0]
-    assert all(r.completed for r in small.field_runs + small.convergence_runs + small.sweep_runs)
+    runs = small.field_runs + small.convergence_runs + small.sweep_runs
+    assert all(r.completed for r in runs)
+    assert [r.outcome for r in runs] == ["ok"] * len(runs)
     assert small.theoretical_distance == pytest.approx(
         theoretical_settling_distance(PAPER.classical.kp, PAPER.classical.kd)
     )
@@ -276,7 +284,7 @@ def test_checks_agree_with_the_numbers(small: Reproduction) -> None:
 def test_format_tables_contains_each_law_and_the_checks(small: Reproduction) -> None:
     text = format_tables(small)
     lines = text.splitlines()
-    assert "| law | all | L1 | C1 | L2 | C2 | L3 |" in lines
+    assert "| law | all | L1 | C1 | L2 | C2 | L3 | judged as the daemon would |" in lines
     for law in PAPER_LAWS:
         field_rows = [line for line in lines if line.startswith(f"| {law.value} |")]
         # one row in each of the field, convergence and recovery tables
@@ -297,8 +305,22 @@ def test_format_tables_contains_each_law_and_the_checks(small: Reproduction) -> 
     bs_conv = [line for line in lines if line.startswith("| backstepping |")][1]
     with_ts = linear_tool_settling(LawName.BACKSTEPPING, small.field.gains, -2.5)
     assert with_ts is not None
-    assert bs_conv.endswith(f"| {with_ts:.1f} m |")
+    assert bs_conv.endswith(f"| {with_ts:.1f} m | ok |")
+    assert "FAIL as the daemon would judge them" not in text
     assert f"| {small.theoretical_distance:.1f} m |" in bs_conv
+
+
+def test_a_run_the_daemon_would_stop_says_so_in_the_tables(small: Reproduction) -> None:
+    result = small.sweep_runs[0]
+    assert result.verdict is not None
+    failure = Failure("disengaged", "fault condition: tool_deviation", 12.5, 30.25)
+    failed = replace(result, verdict=replace(result.verdict, failures=(failure,)))
+    text = format_tables(replace(small, sweep_runs=(failed, *small.sweep_runs[1:])))
+    row = next(line for line in text.splitlines() if line.startswith("| -2.0 | "))
+    outcome = "FAIL (disengaged: fault condition: tool_deviation (t 12.50 s, s 30.25 m))"
+    assert row.endswith(f"| {outcome} |")
+    assert "1 run(s) FAIL as the daemon would judge them:" in text
+    assert f"- {failed.label}: {outcome}" in text
 
 
 def test_run_scenario_reports_progress(small: Reproduction) -> None:

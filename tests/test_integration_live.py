@@ -19,7 +19,7 @@ from implementd.core.connection import Snapshot
 from implementd.core.supervisor import Fault, Mode
 from implementd.io.daemon import Daemon
 from implementd.protocol.can import MessageKind, RejectReason, RollingCounter
-from implementd.sim.demo import LiveSession
+from implementd.sim.demo import LiveSession, offline_twin
 from implementd.sim.live import LiveReport
 from implementd.sim.offline import error_stats, simulate, tool_errors
 from implementd.sim.scenario import load_scenario
@@ -97,9 +97,7 @@ def test_drives_the_field_within_the_offline_bounds(tmp_path: FilePath) -> None:
     report, engaged, overruns = asyncio.run(main())
     assert report.stop_reason == "path end"
     live = error_stats(np.asarray([r.tool_err for r in report.rows if r.tool_err is not None]))
-    from dataclasses import replace
-
-    offline = error_stats(tool_errors(simulate(replace(scenario, speed=speed), run)))
+    offline = error_stats(tool_errors(simulate(offline_twin(scenario, speed), run)))
     # Same scenario, another noise realisation and real-time jitter: the live run stays within
     # the offline envelope (measured here: live max 0.60 m vs offline 0.58 m at 2 m/s).
     assert live.max <= offline.max * 1.25 + 0.05

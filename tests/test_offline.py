@@ -57,6 +57,8 @@ def scenario_toml(segments: list[dict[str, Any]], laws: list[str], **tables: dic
         "control": {"speed": 2.0},
         "start": {"s": 3.0, "tool_offset": 0.5},
         "implement": {"ts": TOOL.ts, "ty": TOOL.ty, "name": TOOL.name},
+        # the daemon set up for these starting offsets (T 0.5 m off, O 1 m off the path)
+        "supervisor": {"max_tool_error": 1.5, "capture_distance": 2.0},
     }
     for name, values in tables.items():
         if name == "start":

@@ -26,6 +26,7 @@ from implementd.core.predictive import (
     steady_curvature,
 )
 from implementd.errors import ConfigError
+from implementd.sim.limits import unjudged
 from implementd.sim.offline import error_stats, simulate, tool_errors
 from implementd.sim.optimal import optimal_run
 from implementd.sim.scenario import Run, Scenario, load_scenario
@@ -45,8 +46,12 @@ def quiet(scenario: Scenario) -> Scenario:
 
 
 def short_uturn(speed: float = 2.0) -> Scenario:
-    """The U-turn at 2 m/s: ~1500 ticks, enough for a closed loop, fast enough for the suite."""
-    return replace(load_scenario(SCENARIOS / "uturn-r6.toml"), speed=speed)
+    """The U-turn at 2 m/s: ~1500 ticks, enough for a closed loop, fast enough for the suite.
+
+    The laws are compared over the whole turn: the supervisor does not stop a run on the
+    deviations (with the daemon's defaults it would, O > 1 m off in the turn: test_sim_judge).
+    """
+    return unjudged(replace(load_scenario(SCENARIOS / "uturn-r6.toml"), speed=speed))
 
 
 # ---- the limit ------------------------------------------------------------------------------
@@ -212,7 +217,7 @@ def test_closed_loop_mpc_uturn() -> None:
 
 def test_closed_loop_front_implement_predictive_s_curve() -> None:
     front = ImplementGeometry(2.5, -0.5, "front")
-    scenario = replace(load_scenario(SCENARIOS / "s-curve-r8.toml"), speed=2.0)
+    scenario = unjudged(replace(load_scenario(SCENARIOS / "s-curve-r8.toml"), speed=2.0))
     result = simulate(scenario, Run(LawName.PREDICTIVE, front))
     assert result.completed
     stats = error_stats(tool_errors(result))

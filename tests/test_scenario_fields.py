@@ -259,10 +259,24 @@ def test_gnss_outage_is_a_daemon_stop_with_default_thresholds(tmp_path: Path) ->
     assert "gnss_stale" in result.stop_reason
     ride = load_scenario(
         quick(
-            tmp_path, extra + "[supervisor]\ngnss_late = 1.2\n[estimation]\nmax_prediction = 1.5\n"
+            tmp_path,
+            extra
+            + "[supervisor]\ngnss_late = 1.2\nheading_max_age = 1.3\n"
+            + "[estimation]\nmax_prediction = 1.5\n",
         )
     )
     assert simulate(ride, ride.runs[0]).completed
+    # gnss_late alone is not enough: the heading comes with the epoch, the daemon would stop
+    # on heading_stale (the old simulator rode through and printed ok)
+    half = load_scenario(
+        quick(
+            tmp_path, extra + "[supervisor]\ngnss_late = 1.2\n[estimation]\nmax_prediction = 1.5\n"
+        )
+    )
+    stopped = simulate(half, half.runs[0])
+    assert not stopped.completed
+    assert "heading_stale" in stopped.stop_reason
+    assert not stopped.passed
 
 
 def test_rtk_float_is_a_daemon_stop_unless_float_is_accepted(tmp_path: Path) -> None:

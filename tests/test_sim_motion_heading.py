@@ -39,9 +39,15 @@ def test_single_antenna_tracks_after_acquiring(tmp_path: Path) -> None:
     # nothing is controlled before the heading is usable: min_distance at 1 m/s, plus the
     # first course update
     assert 3.0 <= heading.first_usable_at <= 3.5
-    first = next(i for i, r in enumerate(motion.rows) if r.t >= heading.first_usable_at)
-    assert all(r.delta_cmd is None for r in motion.rows[: first - 1])
-    assert motion.rows[first + 5].delta_cmd is not None
+    # the daemon's supervisor: a whole epoch (position + heading) only once the heading is
+    # usable, then the fix debounce (2 s) before READY, and the operator engages at READY
+    assert motion.verdict is not None
+    engaged = motion.verdict.engaged_at
+    assert engaged is not None
+    assert 2.0 <= engaged - heading.first_usable_at <= 2.2
+    first = next(i for i, r in enumerate(motion.rows) if r.t >= engaged)
+    assert all(r.delta_cmd is None for r in motion.rows[:first])
+    assert all(r.delta_cmd is not None for r in motion.rows[first : first + 50])
     # once usable it stays usable on this drive
     assert heading.lost_after_first == 0
     assert heading.last is not None

@@ -10,6 +10,7 @@ python-can.
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -59,6 +60,17 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
         "--slip-compensation",
         action="store_true",
         help="extended-model laws with the sliding observer (plain until it converges)",
+    )
+    sim.add_argument(
+        "--band",
+        type=float,
+        help="FAIL when the true |y_T| leaves this band (m; default the scenario's judge.band, "
+        "else its supervisor.max_tool_error)",
+    )
+    sim.add_argument(
+        "--max-saturation",
+        type=float,
+        help="FAIL when the command stays saturated longer (s; default judge.max_saturation)",
     )
     sim.add_argument(
         "--out",
@@ -171,7 +183,7 @@ def _run_optimal(args: argparse.Namespace, scenario: Scenario) -> int:
     """``sim --law optimal``: the offline limit (implementd.sim.optimal), not a law."""
     from implementd.core.geometry import ImplementGeometry
     from implementd.formats.telemetry import write_telemetry
-    from implementd.sim.limits import quiet, requests_of
+    from implementd.sim.limits import quiet, requests_of, unjudged
     from implementd.sim.offline import error_stats, simulate, tool_errors
     from implementd.sim.optimal import optimal_run
     from implementd.sim.scenario import Run
@@ -188,7 +200,7 @@ def _run_optimal(args: argparse.Namespace, scenario: Scenario) -> int:
     print(f"scenario {scenario.name}: {scenario.description}")
     print("the limit: steering minimising the integral of y_T^2 over the path, noise-free,")
     print("within the simulator's actuator (dead time, lag, rate limit, saturation)")
-    warm = simulate(noise_free, Run(LawName.PREDICTIVE, implement))
+    warm = simulate(unjudged(noise_free), Run(LawName.PREDICTIVE, implement))  # a seed only
     per = 1
     limit = optimal_run(
         noise_free, Run(LawName.PREDICTIVE, implement), guess=requests_of(warm, per)
@@ -217,6 +229,7 @@ def _run_offline(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario, check_runs=False)  # checked below, as run
     if args.seed is not None:
         scenario = replace(scenario, sensors=replace(scenario.sensors, seed=args.seed))
+    scenario = with_judging(scenario, args.band, args.max_saturation)
     if args.law == "optimal":
         return _run_optimal(args, scenario)
     runs = list(scenario.runs)
@@ -252,15 +265,23 @@ def _run_offline(args: argparse.Namespace) -> int:
         f"{'law':<18} {'Ts':>6} {'Ty':>6} {'median':>8} {'p95':>8} {'max':>8}  "
         f"{'end':<10} hold-ticks"
     )
+    failed = 0
     for run, out in zip(runs, files, strict=True):
         with progress(f"running {run.law.value} Ts {run.implement.ts:+.2f} m"):
             result = simulate(scenario, run)
         stats = error_stats(tool_errors(result))
+        verdict = result.verdict
+        word = "ok" if result.passed else "FAIL"
+        failed += not result.passed
         print(
             f"{run.law.value:<18} {run.implement.ts:>+6.2f} {run.implement.ty:>+6.2f} "
             f"{stats.median:>8.3f} {stats.p95:>8.3f} {stats.max:>8.3f}  "
-            f"{'ok' if result.completed else result.stop_reason:<10} {result.cannot_command_ticks}"
+            f"{word:<10} {result.cannot_command_ticks}"
         )
+        if verdict is not None:
+            print("\n".join(verdict.summary()))
+        if not result.completed:
+            print(f"  stopped: {result.stop_reason}")
         if args.slip_compensation and result.sliding:
             active = sum(1 for row in result.sliding if row.compensation.value == "active")
             print(f"  extended-model form on {100.0 * active / len(result.sliding):.0f} % of ticks")
@@ -268,7 +289,29 @@ def _run_offline(args: argparse.Namespace) -> int:
             write_result(out, result)
             print(f"  telemetry: {out}")
     print("|y_T| in metres (exact projection of the implement point onto the path)")
+    if failed:
+        print(f"FAIL: {failed} of {len(runs)} runs (judged as the daemon would)")
+        return 1
     return 0
+
+
+def with_judging(scenario: Scenario, band: float | None, max_saturation: float | None) -> Scenario:
+    """``scenario`` judged with the ``--band``/``--max-saturation`` overrides (None: its own)."""
+    from implementd.errors import ScenarioError
+
+    judging = scenario.judging
+    if band is not None:
+        if not (math.isfinite(band) and band > 0.0):
+            raise ScenarioError("--band", f"must be a finite number of metres > 0, got {band!r}")
+        judging = replace(judging, band=band)
+    if max_saturation is not None:
+        if not (math.isfinite(max_saturation) and max_saturation > 0.0):
+            raise ScenarioError(
+                "--max-saturation",
+                f"must be a finite number of seconds > 0, got {max_saturation!r}",
+            )
+        judging = replace(judging, max_saturation=max_saturation)
+    return replace(scenario, judging=judging)
 
 
 def _run_live(args: argparse.Namespace) -> int:

@@ -58,7 +58,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from types import MappingProxyType
-from typing import Final
+from typing import Final, Protocol
 
 import can
 
@@ -98,7 +98,15 @@ from implementd.protocol.gnss import make_receiver
 from implementd.protocol.nmea import FixQuality, GgaFix, HeadingReading
 from implementd.protocol.nmea import SpeedReading as VtgSpeed
 
-__all__ = ["Connection", "Counters", "Snapshot"]
+__all__ = [
+    "CanInputs",
+    "Connection",
+    "Counters",
+    "GnssStamps",
+    "Snapshot",
+    "law_refusal",
+    "supervisor_inputs",
+]
 
 # How far past the configured steering limit a measured angle may be (mechanical compliance,
 # encoder offset) before it is taken for a broken encoder.
@@ -205,6 +213,95 @@ class Counters:
     can_rejected: Mapping[str, int]  # per reason, non-zero only (error frames included)
     bus: Mapping[str, int]  # BusHealth counters (error frames per class, sends ok/failed)
     core: Mapping[str, int]  # encoder implausible, encode errors
+
+
+class GnssStamps(Protocol):
+    """What the supervisor reads of the GNSS side (:class:`PoseEstimator` is one)."""
+
+    @property
+    def gnss_at(self) -> float | None: ...
+
+    @property
+    def fix_quality(self) -> int | None: ...
+
+    @property
+    def heading_at(self) -> float | None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class CanInputs:
+    """The vehicle side of a tick's supervisor inputs: CAN receipt times (monotonic s, None =
+    never), the readings' flags, the bus (fields as :class:`SupervisorInputs`)."""
+
+    encoder_at: float | None
+    encoder_valid: bool
+    speed_at: float | None
+    speed_from_can: bool
+    ecu_at: float | None
+    autosteer_available: bool
+    ecu_override: bool
+    ecu_fault: bool
+    can_state: BusState | None
+    can_send_failed_at: float | None
+
+
+def supervisor_inputs(
+    gnss: GnssStamps,
+    result: TickResult | None,
+    can_side: CanInputs,
+    *,
+    path_loaded: bool = True,
+    sliding_fault: str | None = None,
+    h5_ok: bool = True,
+    heading_uncertain: bool = False,
+) -> SupervisorInputs:
+    """One tick's supervisor inputs from its pieces: the GNSS stamps, the controller's tick
+    (``result`` None: no projection, no law), the vehicle side. The one mapping from a
+    controller result to what the supervisor judges (y, y_T, the law's refusal), shared by
+    :meth:`Connection.tick` and the offline simulator."""
+    match = None if result is None else result.match
+    command = None if result is None else result.command
+    law_reason, speed_too_low = law_refusal(
+        None if command is None else command.cannot_command, sliding_fault
+    )
+    return SupervisorInputs(
+        gnss_at=gnss.gnss_at,
+        fix_quality=gnss.fix_quality,
+        heading_at=gnss.heading_at,
+        encoder_at=can_side.encoder_at,
+        encoder_valid=can_side.encoder_valid,
+        speed_at=can_side.speed_at,
+        speed_from_can=can_side.speed_from_can,
+        ecu_at=can_side.ecu_at,
+        autosteer_available=can_side.autosteer_available,
+        ecu_override=can_side.ecu_override,
+        ecu_fault=can_side.ecu_fault,
+        can_state=can_side.can_state,
+        can_send_failed_at=can_side.can_send_failed_at,
+        path_loaded=path_loaded,
+        path_status=None if match is None else match.status,
+        lateral=None if match is None else match.lateral,
+        tool_lateral=None if result is None else result.tool_lateral,
+        law_cannot_command=law_reason,
+        law_speed_too_low=speed_too_low,
+        h5_ok=h5_ok,
+        heading_uncertain=heading_uncertain,
+    )
+
+
+def law_refusal(cannot: CannotCommand | None, sliding_fault: str | None) -> tuple[str | None, bool]:
+    """What the supervisor reads of the law's answer: ``(law_cannot_command, law_speed_too_low)``.
+
+    The low-speed refusal is not a fault (the supervisor HOLDs); any other refusal, or a sliding
+    fault of the observer the law is compensating with (``sliding_fault``: an implausible
+    estimate is a fault, never a command, core.sliding), is the reason of a fault. Shared by
+    :meth:`Connection.tick` and the offline simulator (one mapping, one supervisor).
+    """
+    if cannot is CannotCommand.SPEED_TOO_LOW:
+        return sliding_fault, True
+    if cannot is not None:
+        return cannot.value, False
+    return sliding_fault, False
 
 
 class Connection:
@@ -522,16 +619,7 @@ class Connection:
         if command is not None:
             law_angle, law_unsaturated = command.angle, command.unsaturated
             saturated, cannot = command.saturated, command.cannot_command
-        law_reason: str | None = None
-        speed_too_low = False
-        if cannot is not None:
-            if cannot is CannotCommand.SPEED_TOO_LOW:
-                speed_too_low = True
-            else:
-                law_reason = cannot.value
-        if slip.fault is not None and self._settings.slip_compensation and law_reason is None:
-            # An implausible sliding estimate is a fault, never a command (core.sliding).
-            law_reason = slip.fault.value
+        fault = slip.fault if self._settings.slip_compensation else None
         vehicle = self.vehicle
         encoder = vehicle.input_status(InputKind.STEERING)
         ecu = self._ecu
@@ -541,32 +629,28 @@ class Connection:
         health = self.bus_health
         h5_ok = controller.h5_ok() if controller is not None else False
         estimator = self.estimator
-        decision = self.supervisor.step(
-            SupervisorInputs(
-                gnss_at=estimator.gnss_at,
-                fix_quality=estimator.fix_quality,
-                heading_at=estimator.heading_at,
-                encoder_at=encoder.fresh_at,
-                encoder_valid=encoder.value_ok and not self._steering_implausible,
-                speed_at=vehicle.input_status(InputKind.SPEED).accepted_at,
-                speed_from_can=self.config.can.speed_from_can,
-                ecu_at=vehicle.input_status(InputKind.READINESS).accepted_at,
-                autosteer_available=available,
-                ecu_override=override,
-                ecu_fault=ecu_fault,
-                can_state=health.state,
-                can_send_failed_at=health.last_send_failure_at,
-                path_loaded=controller is not None,
-                path_status=path_status,
-                lateral=lateral,
-                tool_lateral=tool,
-                law_cannot_command=law_reason,
-                law_speed_too_low=speed_too_low,
-                h5_ok=h5_ok,
-                heading_uncertain=self._heading_uncertain(),
-            ),
-            now,
+        can_side = CanInputs(
+            encoder_at=encoder.fresh_at,
+            encoder_valid=encoder.value_ok and not self._steering_implausible,
+            speed_at=vehicle.input_status(InputKind.SPEED).accepted_at,
+            speed_from_can=self.config.can.speed_from_can,
+            ecu_at=vehicle.input_status(InputKind.READINESS).accepted_at,
+            autosteer_available=available,
+            ecu_override=override,
+            ecu_fault=ecu_fault,
+            can_state=health.state,
+            can_send_failed_at=health.last_send_failure_at,
         )
+        inputs = supervisor_inputs(
+            estimator,
+            result,
+            can_side,
+            path_loaded=controller is not None,
+            sliding_fault=None if fault is None else fault.value,
+            h5_ok=h5_ok,
+            heading_uncertain=self._heading_uncertain(),
+        )
+        decision = self.supervisor.step(inputs, now)
         # Disabled frames carry the measured angle; once the encoder is stale, the last one it
         # gave (an ECU ignoring the enable bit must not be sent to straight ahead).
         if measured is not None:

@@ -29,9 +29,11 @@ from implementd.io.daemon import Daemon
 from implementd.sim.live import LiveReport, LiveSettings, LiveVehicle
 from implementd.sim.offline import ErrorStats, RunResult, error_stats, simulate, tool_errors
 from implementd.sim.peer import DEFAULT_DATUM as DEFAULT_DATUM  # the daemon's must be the same
-from implementd.sim.scenario import Run, Scenario
+from implementd.sim.scenario import DaemonLimits, Run, Scenario
 
 REPO_ROOT = FilePath(__file__).resolve().parents[2]
+# The demo daemon's [supervisor] deviations and debounce; its offline twin is judged with them.
+DEMO_SUPERVISOR = DaemonLimits(fix_debounce=0.5, capture_distance=2.0, max_tool_error=1.0)
 
 
 def write_path_csv(path: Path, file: FilePath, datum: Datum) -> None:
@@ -124,9 +126,9 @@ smoothing_length = 0.0
 capture_distance = 5.0
 
 [supervisor]
-fix_debounce = 0.5
-capture_distance = 2.0
-max_tool_error = 1.0
+fix_debounce = {DEMO_SUPERVISOR.fix_debounce}
+capture_distance = {DEMO_SUPERVISOR.capture_distance}
+max_tool_error = {DEMO_SUPERVISOR.max_tool_error}
 # The simulator shares this process and its event loop: a stall of the process stops both the
 # vehicle's frames and the daemon, so CAN staleness gets headroom over the robot's defaults.
 {headroom}
@@ -134,6 +136,18 @@ max_tool_error = 1.0
 """,
         encoding="utf-8",
     )
+
+
+def offline_twin(scenario: Scenario, speed: float) -> Scenario:
+    """The offline run to compare a live one with: its speed, judged by a supervisor with the
+    settings the demo's daemon runs with (:data:`DEMO_SUPERVISOR`)."""
+    daemon = replace(
+        scenario.daemon,
+        fix_debounce=DEMO_SUPERVISOR.fix_debounce,
+        capture_distance=DEMO_SUPERVISOR.capture_distance,
+        max_tool_error=DEMO_SUPERVISOR.max_tool_error,
+    )
+    return replace(scenario, speed=speed, daemon=daemon)
 
 
 def _compensated(scenario: Scenario, run: Run) -> bool:
@@ -272,8 +286,7 @@ async def run_demo(
     finally:
         session.daemon.stop()
         await daemon_task
-    offline_scenario = replace(scenario, speed=speed)
-    offline = simulate(offline_scenario, run)
+    offline = simulate(offline_twin(scenario, speed), run)
     live_errors = [row.tool_err for row in live.rows if row.tool_err is not None]
     import numpy as np
 

@@ -218,23 +218,24 @@ def format_tables(reproduction: Reproduction) -> str:
         "Implement lateral error |y_T| on the paper's field, median / p95 / max in cm "
         "(Ts = -2.5 m, Ty = -0.5 m, v = 0.75 m/s, k_y = 0.21, k_theta = 0.63):",
         "",
-        "| law | all | " + " | ".join(names) + " |",
-        "|---|---|" + "---|" * len(names),
+        "| law | all | " + " | ".join(names) + " | judged as the daemon would |",
+        "|---|---|" + "---|" * len(names) + "---|",
     ]
     for result in reproduction.field_runs:
         stats = stats_by_segment(result, names)
         lines.append(
             f"| {result.run.law.value} | {_fmt(stats['all'])} | "
             + " | ".join(_fmt(stats[name]) for name in names)
-            + " |"
+            + f" | {result.outcome} |"
         )
     lines += [
         "",
         "Distance driven until |y_T| stays within 5 cm, "
         "from a 1 m initial implement offset on a straight:",
         "",
-        "| law | simulated | linearised as the paper (Ts neglected) | linearised with Ts |",
-        "|---|---|---|---|",
+        "| law | simulated | linearised as the paper (Ts neglected) | linearised with Ts "
+        "| judged as the daemon would |",
+        "|---|---|---|---|---|",
     ]
     gains = reproduction.field.gains
     for result in reproduction.convergence_runs:
@@ -246,7 +247,8 @@ def format_tables(reproduction: Reproduction) -> str:
         )
         with_ts = _fmt_distance(linear_tool_settling(law, gains, result.run.implement.ts))
         lines.append(
-            f"| {law.value} | {_fmt_distance(settling_distance(result))} | {paper} | {with_ts} |"
+            f"| {law.value} | {_fmt_distance(settling_distance(result))} | {paper} | {with_ts} "
+            f"| {result.outcome} |"
         )
     after = [
         (seg_index, seg)
@@ -273,13 +275,26 @@ def format_tables(reproduction: Reproduction) -> str:
             "",
             "Backstepping, Ty = -0.5 m, |y_T| against Ts (cm, median / p95 / max):",
             "",
-            "| Ts (m) | median / p95 / max |",
-            "|---|---|",
+            "| Ts (m) | median / p95 / max | judged as the daemon would |",
+            "|---|---|---|",
         ]
         for result in sorted(reproduction.sweep_runs, key=lambda r: r.run.implement.ts):
             lines.append(
-                f"| {result.run.implement.ts:+.1f} | {_fmt(error_stats(tool_errors(result)))} |"
+                f"| {result.run.implement.ts:+.1f} | {_fmt(error_stats(tool_errors(result)))} "
+                f"| {result.outcome} |"
             )
+    stopped = [
+        result
+        for result in (
+            *reproduction.field_runs,
+            *reproduction.convergence_runs,
+            *reproduction.sweep_runs,
+        )
+        if not result.passed
+    ]
+    if stopped:
+        lines += ["", f"{len(stopped)} run(s) FAIL as the daemon would judge them:", ""]
+        lines += [f"- {result.label}: {result.outcome}" for result in stopped]
     lines += ["", "The paper's claims, checked:", ""]
     for check in reproduction.checks:
         lines.append(f"- [{'PASS' if check.passed else 'FAIL'}] {check.claim}: {check.evidence}")

@@ -12,11 +12,14 @@ scenario (all in the scenario format, so each one can be written as a file):
   to the left of every segment, the receiver reporting roll (the levelled lever arm of issue 13);
 - ``GNSS outage 1 s``: dynamic, dry, no epoch for 1 s from s = 55 m (in the first curve), the
   daemon set to dead-reckon through it (``supervisor.gnss_late`` 1.2 s,
-  ``estimation.max_prediction`` 1.5 s; with the defaults it stops: the table's footnote).
+  ``supervisor.heading_max_age`` 1.3 s, ``estimation.max_prediction`` 1.5 s; with the
+  defaults it stops: the table's footnote).
 
 Every run starts with a 10 m run-in (``start.run_in``): the robot drives onto the row already on
 the slope, steering held, and the law engages at the start; the observer gets those metres to
-converge, as it would on the headland. Runs the daemon would stop are reported as stopped.
+converge, as it would on the headland. Runs are judged as the daemon would
+(:mod:`implementd.sim.judge`): one it would stop is reported as stopped, one outside the band
+or saturated too long as FAIL, with the reason.
 """
 
 from __future__ import annotations
@@ -30,7 +33,6 @@ from pathlib import Path
 from implementd.core.laws import LawName
 from implementd.sim.offline import ErrorStats, RunResult, error_stats, simulate, tool_errors
 from implementd.sim.scenario import (
-    DaemonLimits,
     Event,
     EventKind,
     Run,
@@ -83,9 +85,10 @@ def apply_condition(scenario: Scenario, condition: Condition) -> Scenario:
             changed,
             events=(Event(EventKind.GNSS_OUTAGE, duration=1.0, at_s=OUTAGE_AT),),
             daemon=(
-                DaemonLimits(gnss_late=1.2, max_prediction=1.5)
+                # the heading (HDT) goes with the epoch: its age limit must ride through too
+                replace(scenario.daemon, gnss_late=1.2, max_prediction=1.5, heading_max_age=1.3)
                 if condition.ride_through
-                else DaemonLimits()
+                else scenario.daemon
             ),
         )
     return changed
@@ -101,6 +104,8 @@ class Cell:
     completed: bool
     stop_reason: str
     active_share: float  # share of ticks in the extended form
+    passed: bool = True  # judged as the daemon would (RunResult.passed)
+    outcome: str = "ok"  # RunResult.outcome
 
 
 def _run_one(job: tuple[str, str, Condition, LawName, bool]) -> Cell:
@@ -118,6 +123,8 @@ def _run_one(job: tuple[str, str, Condition, LawName, bool]) -> Cell:
         result.completed,
         result.stop_reason,
         active / max(1, len(result.sliding)),
+        result.passed,
+        result.outcome,
     )
 
 
@@ -164,7 +171,9 @@ def stopped_with_defaults(scenario_dir: Path) -> Cell:
 def _cm(cell: Cell) -> str:
     s = cell.stats
     text = f"{s.median * 100:.1f} / {s.p95 * 100:.1f} / {s.max * 100:.1f}"
-    return text if cell.completed else f"stopped ({cell.stop_reason})"
+    if not cell.completed:
+        return f"stopped ({cell.stop_reason})"
+    return text if cell.passed else f"{text} {cell.outcome}"
 
 
 def format_fields_tables(cells: list[Cell], footnote: Cell | None = None) -> str:
@@ -233,13 +242,13 @@ def target_checks(cells: list[Cell]) -> list[tuple[bool, str]]:
         ratio = slope.stats.p95 / dry.stats.p95
         out.append(
             (
-                slope.completed and median < 0.03,
+                slope.passed and median < 0.03,
                 f"{law.value} compensated: median {median * 100:.1f} cm < 3 cm",
             )
         )
         out.append(
             (
-                slope.completed and ratio <= 1.5,
+                slope.passed and ratio <= 1.5,
                 f"{law.value} compensated: p95 {slope.stats.p95 * 100:.1f} cm = {ratio:.2f}x the "
                 f"dry (dynamic, plain) {dry.stats.p95 * 100:.1f} cm (<= 1.5x)",
             )

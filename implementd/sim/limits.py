@@ -9,6 +9,10 @@ comes with issue 11). The limit (:mod:`implementd.sim.optimal`) is computed nois
 same plant, warm-started from the predictive law's noise-free requests; the laws also run
 noise-free (``predictive*``, ``backstepping*``) so that the ratio can be read both ways.
 
+Every law's run is judged as the daemon would (:mod:`implementd.sim.judge`): a cell the daemon
+would not have driven through is marked FAIL (its numbers stop where the daemon stopped) and
+listed under the table, and a target resting on it is not met.
+
 Targets of issue 12, checked and reported, never tuned for: on the paper field predictive p95
 and max at most 0.4x backstepping's and median no worse; on every field predictive max within
 1.5x of the limit's.
@@ -87,6 +91,16 @@ def _conditions(scenario: Scenario, slip: bool) -> list[tuple[str, Scenario]]:
     return out
 
 
+def unjudged(scenario: Scenario) -> Scenario:
+    """``scenario`` with a supervisor that never stops a run on the deviations (a seed's run)."""
+    daemon = replace(scenario.daemon, max_tool_error=50.0, capture_distance=50.0)
+    return replace(scenario, daemon=daemon)
+
+
+def _failed(entry: Entry) -> bool:
+    return entry.result.verdict is not None and not entry.result.passed
+
+
 def requests_of(result: RunResult, per: int) -> tuple[float, ...]:
     """A run's steering requests every ``per`` ticks (the limit's warm start)."""
     commands = [row.delta_cmd if row.delta_cmd is not None else 0.0 for row in result.rows]
@@ -120,7 +134,8 @@ def run_study(
             for law in (LawName.BACKSTEPPING, LawName.PREDICTIVE):
                 if progress is not None:
                     progress(f"{field} / {condition}: {law.value}, noise-free")
-                result = simulate(noise_free, Run(law, implement))
+                run = Run(law, implement)
+                result = simulate(noise_free, run)
                 entries.append(
                     Entry(
                         field,
@@ -131,7 +146,9 @@ def run_study(
                     )
                 )
                 if law is LawName.PREDICTIVE:
-                    warm = result
+                    # the optimiser's seed only (not a judged entry): the whole drive, even
+                    # where the daemon would have stopped the reported run
+                    warm = result if result.completed else simulate(unjudged(noise_free), run)
             if progress is not None:
                 progress(f"{field} / {condition}: the limit (optimal)")
             per = 1
@@ -185,9 +202,14 @@ def format_study(study: Study) -> str:
                     if label == "limit" or limit is None
                     else (f" (x{_ratio(st.max, limit.stats.max)})")
                 )
-                cells.append(f"{_cm(st.median)} / {_cm(st.p95)} / {_cm(st.max)}{ratio}")
+                mark = " FAIL" if _failed(entry) else ""
+                cells.append(f"{_cm(st.median)} / {_cm(st.p95)} / {_cm(st.max)}{ratio}{mark}")
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
         lines.append("")
+        failed = [e for e in study.entries if e.condition == condition and _failed(e)]
+        if failed:
+            lines += ["FAIL: runs the daemon would not have driven through (numbers up to there):"]
+            lines += ["", *(f"- {e.field} / {e.label}: {e.result.outcome}" for e in failed), ""]
     lines += ["Targets (issue 12), checked:", ""]
     lines += [f"- {line}" for line in check_targets(study)]
     return "\n".join(lines)
@@ -201,6 +223,7 @@ def check_targets(study: Study) -> list[str]:
         if pred is not None and back is not None:
             p, b = pred.stats, back.stats
             ok = p.p95 <= 0.4 * b.p95 and p.max <= 0.4 * b.max and p.median <= b.median
+            ok = ok and not _failed(pred) and not _failed(back)
             out.append(
                 f"[{'PASS' if ok else 'FAIL'}] {condition}, paper field: predictive p95 "
                 f"{_cm(p.p95)} cm = {p.p95 / b.p95:.2f}x backstepping's, max {_cm(p.max)} cm "
@@ -213,7 +236,7 @@ def check_targets(study: Study) -> list[str]:
             if pred is None or limit is None:
                 continue
             ratio = pred.stats.max / limit.stats.max if limit.stats.max > 0 else math.inf
-            ok = ratio <= 1.5
+            ok = ratio <= 1.5 and not _failed(pred)
             out.append(
                 f"[{'PASS' if ok else 'FAIL'}] {condition}, {field}: predictive max "
                 f"{_cm(pred.stats.max)} cm = {ratio:.1f}x the limit's {_cm(limit.stats.max)} cm "

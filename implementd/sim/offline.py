@@ -7,8 +7,10 @@ tick: a GNSS epoch is produced when one is due (at the GNSS rate, from the true 
 the encoder and speed sensor are read; the estimator predicts O's pose for the tick from the last
 epoch by dead reckoning (exactly what the daemon does); the controller projects it and runs the
 law; the request goes to the actuator (dead time, lag, rate limit, saturation); the plant moves
-on to the next tick. When the law cannot command, the request holds the measured angle (as the
-daemon's supervisor would, without engaging anything new).
+on to the next tick. The daemon's supervisor decides each tick from the same inputs
+(:mod:`implementd.sim.judge`): the law's angle only while ENGAGED (LAW), the angle latched at a
+HOLD, otherwise the measured angle (DISABLED: the ECU in manual); where the supervisor would
+disengage, the run stops, and its verdict says why, where and when.
 
 Ground truth for telemetry is computed from the true pose with separate path trackers for O and
 for T, so ``tool_err`` is the exact y_T whatever the law used.
@@ -28,13 +30,15 @@ from implementd.core.controller import Controller, ControlSettings, TickResult
 from implementd.core.estimation import EstimatorConfig, Pose2D, PoseEstimator
 from implementd.core.geometry import tool_point
 from implementd.core.laws import SteeringLimits, ToolErrorSource
+from implementd.core.motion_heading import HeadingState
 from implementd.core.path import MatchStatus, PathTracker
 from implementd.core.sliding import SlidingObserver, SlidingObserverConfig
 from implementd.core.sliding_laws import Compensation
-from implementd.core.supervisor import fix_qualities_at_least
+from implementd.core.supervisor import CommandKind
 from implementd.formats.audit import LAW_HEADER, LawColumns, path_fields, settings_fields
 from implementd.formats.telemetry import TelemetryRow, write_telemetry
 from implementd.sim.dynamic import DynamicVehicle, Ground, slope_equilibrium
+from implementd.sim.judge import RunJudge, Verdict, offline_inputs
 from implementd.sim.motion_heading import SimulatedMotionHeading
 from implementd.sim.scenario import Event, EventKind, Run, Scenario
 from implementd.sim.vehicle import GnssSample, SensorModel, SimulatedVehicle, VehicleState
@@ -51,10 +55,26 @@ class RunResult:
     meta: dict[str, object] = field(default_factory=dict)
     sliding: tuple[SlidingSample, ...] = ()
     law_columns: tuple[str, ...] = ()  # per row: formats.audit's law columns (empty: none)
+    verdict: Verdict | None = None  # None: not judged (the offline limit, sim.optimal)
 
     @property
     def label(self) -> str:
         return run_label(self.run)
+
+    @property
+    def passed(self) -> bool:
+        """The daemon would have driven it through: judged and no failure."""
+        return self.verdict is not None and self.verdict.passed
+
+    @property
+    def outcome(self) -> str:
+        """``ok``, ``FAIL (first failure)`` or, for an unjudged run, how it ended."""
+        if self.verdict is None:
+            return "ok" if self.completed else self.stop_reason
+        if self.verdict.passed:
+            return "ok"
+        first = self.verdict.failures[0]
+        return f"FAIL ({first.describe()})"
 
 
 def run_label(run: Run) -> str:
@@ -165,10 +185,11 @@ def simulate(
     ``heading``: a single-antenna receiver whose heading comes from motion
     (:mod:`implementd.sim.motion_heading`) instead of the dual-antenna yaw sample.
 
-    The run is judged as the daemon would: it stops (``completed`` False) when the supervisor
-    would fault on the GNSS (an epoch later than its period + ``supervisor.gnss_late``, or a fix
-    quality below ``supervisor.min_fix_quality``) or the sliding observer reports an
-    implausible estimate.
+    The run is judged as the daemon would (:mod:`implementd.sim.judge`): the daemon's supervisor
+    decides every tick from the same inputs; it stops (``completed`` False) where the supervisor
+    would disengage (stale GNSS, fix quality, an implausible sliding estimate, |y_T| over
+    ``supervisor.max_tool_error``, ...), and :attr:`RunResult.verdict` says ok or FAIL, why,
+    where and when.
     """
     vehicle_model = scenario.vehicle
     sensors: SensorModel = scenario.sensors
@@ -214,11 +235,10 @@ def simulate(
     side_rng = np.random.default_rng([sensors.seed, 7919])
 
     period = 1.0 / scenario.control_rate
-    gnss_period = 1.0 / sensors.gnss_rate
     gnss_every = max(1, round(scenario.control_rate / sensors.gnss_rate))
     latency_ticks = round(scenario.gnss_latency * scenario.control_rate)
-    accepted = fix_qualities_at_least(daemon.min_fix_quality)
-    gnss_max_age = gnss_period + daemon.gnss_late
+    judge = RunJudge(daemon.thresholds(sensors.gnss_rate), scenario.judging, period)
+    judge.prime()
     pending: deque[tuple[int, GnssSample, int]] = deque()  # delivery tick, sample, quality
     started: dict[int, float] = {}
     rows: list[TelemetryRow] = []
@@ -232,7 +252,6 @@ def simulate(
     max_ticks = int(scenario.duration_limit * scenario.control_rate)
     end_s = path.length - scenario.end_margin
     s_now = scenario.start.s
-    last_gnss_at = 0.0
     prev_inputs: tuple[float, float] | None = None
     for tick in range(max_ticks):
         t = tick * period
@@ -266,22 +285,10 @@ def simulate(
             estimator.on_position(delivered.east, delivered.north, quality, t)
             yaw = delivered.yaw if heading is None else _motion_yaw(heading, vehicle, delivered, t)
             epoch_done = estimator.on_heading(yaw, t) if yaw is not None else None
-            last_gnss_at = t
-            if quality not in accepted:
-                stop_reason = f"the daemon would stop: fix_quality (GGA quality {quality})"
-                break
             if observer is not None and epoch_done is not None:
                 if prev_inputs is not None:
                     observer.predict(prev_inputs[0], prev_inputs[1], t)
                 observer.on_epoch(epoch_done.rear_axle, epoch_done.valid_at, t)
-        if stop_reason.startswith("the daemon would stop"):
-            break
-        if t - last_gnss_at > gnss_max_age + 1e-9:
-            stop_reason = (
-                f"the daemon would stop: gnss_stale (no epoch for {t - last_gnss_at:.2f} s "
-                f"> {gnss_max_age:.2f} s)"
-            )
-            break
         steering_measured = vehicle.measure_steering()
         speed_measured = vehicle.measure_speed()
         sliding_estimate = None
@@ -289,32 +296,27 @@ def simulate(
             if prev_inputs is not None:
                 observer.predict(prev_inputs[0], prev_inputs[1], t)
             sliding_estimate = observer.estimate()
-            if sliding_estimate.fault is not None:
-                stop_reason = f"the daemon would stop: {sliding_estimate.fault.value}"
-                break
         prev_inputs = (speed_measured, steering_measured)
+        uncertain = _heading_uncertain(heading)
         if run_in_left > 0.0:
-            # Driving up to the start: steering held, law not engaged, nothing recorded.
+            # Driving up to the start: steering held, law not engaged, nothing recorded; the
+            # supervisor sees the GNSS (its fix debounce), not engaged.
+            judge.decide(
+                offline_inputs(t, estimator, None, heading_uncertain=uncertain),
+                t,
+                s_now,
+                started=False,
+            )
             vehicle.command(held_angle, t)
             vehicle.step(period, speed_now)
             run_in_left -= speed_now * period
             continue
         estimate = estimator.predict(t, steering_angle=steering_measured, can_speed=speed_measured)
-        command_angle: float | None = None
-        compensation = Compensation.OFF
         result: TickResult | None = None
         if estimate is not None:
             result = controller.tick(
                 estimate.pose, speed_measured, steering_measured, sliding_estimate
             )
-            compensation = result.compensation
-            if result.command is not None and result.command.angle is not None:
-                command_angle = result.command.angle
-                saturated += result.command.saturated
-        if command_angle is None:
-            cannot_command += 1
-        vehicle.command(steering_measured if command_angle is None else command_angle, t)
-
         true_pose = vehicle.state.pose
         match_o = truth_o.project(true_pose.x, true_pose.y, true_pose.yaw)
         tx, ty = tool_point(true_pose.x, true_pose.y, true_pose.yaw, run.implement)
@@ -323,11 +325,32 @@ def simulate(
             stop_reason = "vehicle left the path's capture distance"
             break
         s_now = match_o.s
+        fault = None if sliding_estimate is None else sliding_estimate.fault
+        inputs = offline_inputs(
+            t,
+            estimator,
+            result,
+            sliding_fault=None if fault is None else fault.value,
+            h5_ok=controller.h5_ok(),
+            heading_uncertain=uncertain,
+        )
+        decision = judge.decide(inputs, t, s_now, started=True)
+        command = None if result is None else result.command
+        law_angle = None if command is None else command.angle
+        angle = judge.angle(decision, law_angle, steering_measured)
+        command_angle = law_angle if decision.command is CommandKind.LAW else None
+        saturated_now = command_angle is not None and command is not None and command.saturated
+        saturated += saturated_now
+        if command_angle is None:
+            cannot_command += 1
+        vehicle.command(angle, t)
+        compensation = Compensation.OFF if result is None else result.compensation
         tool_err = (
             match_t.lateral
             if match_t is not None and match_t.status is MatchStatus.ON_PATH
             else None
         )
+        judge.observe(decision, t, s_now, tool_err, saturated_now)
         rows.append(
             TelemetryRow(
                 t=t,
@@ -345,9 +368,7 @@ def simulate(
                 v=speed_measured,
             )
         )
-        law_columns.append(
-            format_law(settings, result, "measured" if command_angle is None else "law")
-        )
+        law_columns.append(format_law(settings, result, decision.command.value))
         true_beta = (
             dynamic.sliding_angles() if dynamic is not None else (vehicle_model.side_slip, 0.0)
         )
@@ -360,6 +381,10 @@ def simulate(
                 compensation,
             )
         )
+        stopped = judge.stopped
+        if stopped is not None:
+            stop_reason = f"the daemon would stop: {stopped.reason}"
+            break
         furthest = max(match_o.s, match_t.s if match_t is not None else -math.inf)
         if match_o.status is MatchStatus.AFTER_END or furthest >= end_s:
             stop_reason = "path end"
@@ -400,6 +425,7 @@ def simulate(
         meta=meta,
         sliding=tuple(extras),
         law_columns=tuple(law_columns),
+        verdict=judge.verdict(),
     )
 
 
@@ -434,6 +460,12 @@ def write_result(file: str | os.PathLike[str], result: RunResult) -> None:
         extra_header=SIM_EXTRA_HEADER if extra else (),
         extra=extra,
     )
+
+
+def _heading_uncertain(heading: SimulatedMotionHeading | None) -> bool:
+    """A heading from motion that the filter has but not usable yet (as Connection says)."""
+    last = None if heading is None else heading.last
+    return last is not None and last.state in (HeadingState.ACQUIRING, HeadingState.UNCERTAIN)
 
 
 def _levelled(

@@ -38,6 +38,7 @@ from implementd.core.path import Path
 from implementd.core.selection import Tightest, check_law, h5_policy, tightest
 from implementd.core.sliding import SlidingObserverConfig
 from implementd.core.stability import DEFAULT_MIN_DAMPING
+from implementd.core.supervisor import SupervisorThresholds, fix_qualities_at_least
 from implementd.errors import ConfigError, ScenarioError
 from implementd.formats.config import ControlConfig, parse_sliding
 from implementd.formats.tomlread import Table, load_toml
@@ -152,16 +153,45 @@ class VehicleDynamics:
 
 @dataclass(frozen=True, slots=True)
 class DaemonLimits:
-    """The daemon settings the offline loop applies to GNSS: what it would stop on.
+    """The daemon settings the offline loop's supervisor runs with (``[supervisor]``).
 
-    ``gnss_late`` (s past the expected epoch) and ``min_fix_quality`` as the supervisor's
-    thresholds; ``max_prediction`` (s) as the estimator's dead-reckoning limit.
+    ``gnss_late`` (s past the expected epoch), ``min_fix_quality``, ``fix_debounce`` (s),
+    ``heading_max_age`` (s), ``max_tool_error`` (m, |y_T|) and ``capture_distance`` (m, |y|)
+    as the daemon's ``[supervisor]`` keys of the same names (defaults the daemon's);
+    ``max_prediction`` (s) as the estimator's dead-reckoning limit (``[estimation]``).
     """
 
     gnss_late: float = 0.150
     min_fix_quality: int = 4
     max_prediction: float = 0.5
     fix_debounce: float = 2.0
+    heading_max_age: float = 0.3
+    max_tool_error: float = 0.5
+    capture_distance: float = 1.0
+
+    def thresholds(self, gnss_rate: float) -> SupervisorThresholds:
+        """The supervisor's thresholds for a receiver at ``gnss_rate`` Hz (others: defaults)."""
+        return SupervisorThresholds(
+            gnss_period=1.0 / gnss_rate,
+            gnss_late=self.gnss_late,
+            fix_qualities=fix_qualities_at_least(self.min_fix_quality),
+            fix_debounce=self.fix_debounce,
+            heading_max_age=self.heading_max_age,
+            max_tool_lateral=self.max_tool_error,
+            capture_distance=self.capture_distance,
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Judging:
+    """How a run is judged beyond the supervisor (``[judge]``, ``sim --band/--max-saturation``).
+
+    ``band`` (m): |y_T| (the truth) must stay within it while engaged; None = the supervisor's
+    ``max_tool_error``. ``max_saturation`` (s): the longest the command may stay saturated.
+    """
+
+    band: float | None = None
+    max_saturation: float = 2.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,6 +221,7 @@ class Scenario:
     roll_noise: float = math.radians(0.1)
     events: tuple[Event, ...] = ()
     daemon: DaemonLimits = field(default_factory=DaemonLimits)
+    judging: Judging = field(default_factory=Judging)
     slip_compensation: bool = False
     sliding: SlidingObserverConfig | None = None
     min_damping: float = DEFAULT_MIN_DAMPING  # control.min_damping, as the daemon's
@@ -390,6 +421,7 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
 
     sliding = _read_sliding(root.table("sliding"), vehicle.wheelbase)
     daemon = _read_daemon(root)
+    judging = _read_judging(root)
     events = _read_events(root)
 
     default_implement = _read_implement(
@@ -423,6 +455,7 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
         roll_noise=roll_noise,
         events=events,
         daemon=daemon,
+        judging=judging,
         slip_compensation=slip_compensation,
         sliding=sliding,
         min_damping=min_damping,
@@ -568,12 +601,27 @@ def _read_daemon(root: Table) -> DaemonLimits:
         min_fix_quality=sup.integer("min_fix_quality", 4, low=1, high=5),
         fix_debounce=sup.number("fix_debounce", 2.0, low=0.0, low_open=True, high=60.0, unit="s"),
         max_prediction=est.number("max_prediction", 0.5, low=0.01, high=5.0, unit="s"),
+        heading_max_age=sup.number("heading_max_age", 0.3, low=0.001, high=10.0, unit="s"),
+        max_tool_error=sup.number("max_tool_error", 0.5, low=0.001, high=50.0, unit="m"),
+        capture_distance=sup.number("capture_distance", 1.0, low=0.001, high=50.0, unit="m"),
     )
     if limits.min_fix_quality not in (1, 2, 4, 5):
         raise sup.fail("min_fix_quality", "must be 4 (RTK fixed), 5 (float), 2 (DGPS) or 1 (GPS)")
     sup.finish()
     est.finish()
     return limits
+
+
+def _read_judging(root: Table) -> Judging:
+    table = root.table("judge")
+    judging = Judging(
+        band=table.number("band", low=0.001, high=50.0, unit="m") if "band" in table else None,
+        max_saturation=table.number(
+            "max_saturation", 2.0, low=0.0, low_open=True, high=1e5, unit="s"
+        ),
+    )
+    table.finish()
+    return judging
 
 
 def _read_events(root: Table) -> tuple[Event, ...]:
