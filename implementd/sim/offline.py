@@ -31,7 +31,7 @@ from implementd.core.estimation import EstimatorConfig, Pose2D, PoseEstimator
 from implementd.core.geometry import tool_point
 from implementd.core.laws import SteeringLimits, ToolErrorSource
 from implementd.core.motion_heading import HeadingState
-from implementd.core.path import MatchStatus, PathTracker
+from implementd.core.path import MatchStatus, PathMatch, PathTracker
 from implementd.core.sliding import SlidingObserver, SlidingObserverConfig
 from implementd.core.sliding_laws import Compensation
 from implementd.core.supervisor import CommandKind
@@ -352,20 +352,13 @@ def simulate(
         )
         judge.observe(decision, t, s_now, tool_err, saturated_now)
         rows.append(
-            TelemetryRow(
-                t=t,
-                s=match_o.s,
-                segment=scenario.segment_at(match_o.s),
-                x=true_pose.x,
-                y=true_pose.y,
-                psi=true_pose.yaw,
-                lat_err=match_o.lateral,
-                ang_err=match_o.angular if match_o.angular is not None else math.nan,
-                curvature=match_o.curvature,
-                tool_err=tool_err,
-                delta_cmd=command_angle,
-                delta_meas=steering_measured,
-                v=speed_measured,
+            truth_row(
+                t,
+                match_o,
+                true_pose,
+                scenario.segment_at(match_o.s),
+                tool_err,
+                (command_angle, steering_measured, speed_measured),
             )
         )
         law_columns.append(format_law(settings, result, decision.command.value))
@@ -459,6 +452,34 @@ def write_result(file: str | os.PathLike[str], result: RunResult) -> None:
         result.meta,
         extra_header=SIM_EXTRA_HEADER if extra else (),
         extra=extra,
+    )
+
+
+def truth_row(
+    t: float,
+    match: PathMatch,
+    pose: Pose2D,
+    segment: str,
+    tool_err: float | None,
+    steering: tuple[float | None, float, float],
+) -> TelemetryRow:
+    """A telemetry row of the truth: O's true ``pose`` and its projection ``match``, the true
+    y_T, and ``steering`` = (commanded angle or None, measured angle, speed)."""
+    delta_cmd, delta_meas, v = steering
+    return TelemetryRow(
+        t=t,
+        s=match.s,
+        segment=segment,
+        x=pose.x,
+        y=pose.y,
+        psi=pose.yaw,
+        lat_err=match.lateral,
+        ang_err=match.angular if match.angular is not None else math.nan,
+        curvature=match.curvature,
+        tool_err=tool_err,
+        delta_cmd=delta_cmd,
+        delta_meas=delta_meas,
+        v=v,
     )
 
 

@@ -47,7 +47,7 @@ from implementd.core.geometry import tool_point
 from implementd.core.path import MatchStatus, PathTracker
 from implementd.errors import ScenarioError
 from implementd.formats.telemetry import TelemetryRow
-from implementd.sim.offline import RunResult, start_state
+from implementd.sim.offline import RunResult, start_state, truth_row
 from implementd.sim.scenario import Run, Scenario
 from implementd.sim.vehicle import SensorModel, SimulatedVehicle, VehicleState
 
@@ -134,20 +134,13 @@ def _simulate(
                     if on_path:
                         tool_error[k] = match_t.lateral
             rows.append(
-                TelemetryRow(
-                    t=t,
-                    s=match_o.s,
-                    segment=scenario.segment_at(match_o.s),
-                    x=pose.x,
-                    y=pose.y,
-                    psi=pose.yaw,
-                    lat_err=match_o.lateral,
-                    ang_err=match_o.angular if match_o.angular is not None else math.nan,
-                    curvature=match_o.curvature,
-                    tool_err=match_t.lateral if on_path and match_t is not None else None,
-                    delta_cmd=float(requests[min(k, n - 1)]),
-                    delta_meas=vehicle.state.steering_angle,
-                    v=scenario.speed,
+                truth_row(
+                    t,
+                    match_o,
+                    pose,
+                    scenario.segment_at(match_o.s),
+                    match_t.lateral if on_path and match_t is not None else None,
+                    (float(requests[min(k, n - 1)]), vehicle.state.steering_angle, scenario.speed),
                 )
             )
             furthest = max(match_o.s, match_t.s if match_t is not None else -math.inf)

@@ -36,7 +36,14 @@ from implementd.core.geometry import tool_point
 from implementd.core.path import MatchStatus, PathTracker
 from implementd.formats.telemetry import TelemetryRow
 from implementd.sim.dynamic import DynamicVehicle
-from implementd.sim.offline import ErrorStats, error_stats, ground_at, make_vehicle, start_state
+from implementd.sim.offline import (
+    ErrorStats,
+    error_stats,
+    ground_at,
+    make_vehicle,
+    start_state,
+    truth_row,
+)
 from implementd.sim.peer import EcuDecision, ManualReason, VehicleOutput, VehicleSide
 from implementd.sim.scenario import Run, Scenario
 from implementd.sim.vehicle import SimulatedVehicle
@@ -207,22 +214,17 @@ class SimulatedPlant:
         pose = truth.pose
         side = self.side
         self._rows.append(
-            TelemetryRow(
-                t=t,
-                s=match_o.s,
-                segment=truth.segment or "",
-                x=pose.x,
-                y=pose.y,
-                psi=pose.yaw,
-                lat_err=match_o.lateral,
-                ang_err=match_o.angular if match_o.angular is not None else math.nan,
-                curvature=match_o.curvature,
-                tool_err=truth.tool_error,
-                delta_cmd=self._decision.setpoint,
-                delta_meas=self._initial_steering
-                if side.last_steering is None
-                else side.last_steering,
-                v=self.speed if side.last_speed is None else side.last_speed,
+            truth_row(
+                t,
+                match_o,
+                pose,
+                truth.segment or "",
+                truth.tool_error,
+                (
+                    self._decision.setpoint,
+                    self._initial_steering if side.last_steering is None else side.last_steering,
+                    self.speed if side.last_speed is None else side.last_speed,
+                ),
             )
         )
         if truth.tool_error is not None:
