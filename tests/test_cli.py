@@ -200,12 +200,14 @@ def test_sim_checks_overridden_runs_as_the_daemon_would(
     assert code == 2
     assert stdout == ""
     assert "k_y 0.21 with Ts -5 m: unstable, backstepping needs k_y < 0.20 /m" in stderr
-    # the classical family's loop does not contain Ts: the same implement runs
+    # the classical family's loop does not contain Ts: the same implement runs (and is judged:
+    # T starts behind the path's start and swings past the daemon's 0.5 m, exit 1)
     code, stdout, _ = run_main(
         ["sim", str(scenario_file), "--law", "classical", "--ts", "-5"], capsys
     )
-    assert code == 0
-    assert any(line.startswith("classical ") for line in stdout.splitlines())
+    assert code == 1
+    row = next(line for line in stdout.splitlines() if line.startswith("classical "))
+    assert row.split()[6] == "FAIL"
 
 
 def test_sim_uses_the_daemons_h5_policy(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -232,8 +234,11 @@ def test_sim_uses_the_daemons_h5_policy(tmp_path: Path, capsys: pytest.CaptureFi
     assert "law backstepping needs H5" in stderr
     for law in ("classical", "line-shift"):  # they regulate O: H5 is not theirs
         code, stdout, stderr = run_main(["sim", str(file), "--law", law], capsys)
-        assert code == 0, stderr
-        assert any(line.startswith(f"{law} ") for line in stdout.splitlines())
+        # run, not refused; judged as the daemon would, T swings out past 0.5 m in the turn
+        assert code == 1, stderr
+        row = next(line for line in stdout.splitlines() if line.startswith(f"{law} "))
+        assert row.split()[6] == "FAIL"
+        assert "tool_deviation" in stdout
 
 
 # ---- bad input: one line, exit 2, no traceback --------------------------------------------------

@@ -66,8 +66,10 @@ def one_error_line(err: str) -> str:
 
 @pytest.fixture
 def scenario_file(tmp_path: Path) -> Path:
+    # the daemon set up for the classical run (T at |Ty| = 0.5 m by design): these tests are
+    # about outputs, not verdicts, so every run passes (test_cli's own file FAILs classical)
     file = tmp_path / "short.toml"
-    file.write_text(SCENARIO, encoding="utf-8")
+    file.write_text(SCENARIO + "\n[supervisor]\nmax_tool_error = 1.0\n", encoding="utf-8")
     return file
 
 

@@ -108,18 +108,42 @@ def run_of(scenario: Scenario, law: LawName) -> RunResult:
 def test_a_path_tighter_than_the_implements_reach_fails_not_engaged(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    # R 2.4 m < sqrt(2.5^2 + 0.5^2) = 2.55 m: H5 fails, the daemon refuses to engage. The old
-    # simulator held the measured angle, drove the implement metres off the path, printed ok.
+    # R 2.4 m < sqrt(2.5^2 + 0.5^2) = 2.55 m: H5 fails. The old simulator held the measured
+    # angle, drove the implement metres off the path and printed ok. Now `sim` refuses a law
+    # that needs H5 before running (exit 2, the one H5 policy); run anyway, the supervisor
+    # never engages it.
     file = write(tmp_path, tight(2.4), ["backstepping"])
     code, lines = sim([str(file)], capsys)
-    assert code == 1
-    assert row_of(lines, "backstepping")[6] == "FAIL"
-    assert "  FAIL not engaged: the daemon refuses: h5_violated (t 0.00 s, s 3.00 m)" in lines
-    assert lines[-1] == "FAIL: 1 of 1 runs (judged as the daemon would)"
-    result = run_of(load_scenario(file), LawName.BACKSTEPPING)
+    assert code == 2
+    assert not any(line.startswith("backstepping ") for line in lines)
+    scenario = load_scenario(file, check_runs=False)
+    result = run_of(scenario, LawName.BACKSTEPPING)
     assert result.verdict is not None
+    assert not result.passed
+    (failure,) = result.verdict.failures
+    assert failure.describe() == "not engaged: the daemon refuses: h5_violated (t 0.00 s, s 3.00 m)"
     assert result.verdict.engaged_at is None
     assert all(row.delta_cmd is None for row in result.rows)  # never commanded
+
+
+def test_a_law_without_h5_on_the_tight_path_fails_where_the_implement_leaves_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # classical regulates the rear axle and may run (no H5): engaged at once, the implement
+    # swings out in the R 2.4 m turn (from s = 10 m) and the supervisor disengages there.
+    file = write(tmp_path, tight(2.4), ["classical"])
+    code, lines = sim([str(file)], capsys)
+    assert code == 1
+    assert row_of(lines, "classical")[6] == "FAIL"
+    result = run_of(load_scenario(file), LawName.CLASSICAL)
+    assert result.verdict is not None
+    (failure,) = result.verdict.failures
+    assert failure.kind == "disengaged"
+    assert "tool_deviation" in failure.reason
+    assert failure.s is not None
+    assert 10.0 <= failure.s <= 10.0 + 2.4 * math.pi / 2
+    assert f"  FAIL {failure.describe()}" in lines
+    assert lines[-1] == "FAIL: 1 of 1 runs (judged as the daemon would)"
 
 
 def test_a_rear_implement_far_beyond_an_r8_curve_fails(
@@ -127,10 +151,12 @@ def test_a_rear_implement_far_beyond_an_r8_curve_fails(
 ) -> None:
     # --ts -12 on the R 8 m S-curve: reach 12 m > 8 m; the old simulator printed ok at a median
     # of 14.7 m. (A stability check at the start may refuse it earlier, exit 2: never ok.)
+    # `sim` refuses it before running (unstable: k_y < 0.08 /m needed; exit 2); run anyway,
+    # the supervisor never engages it.
     args = [str(SCENARIOS / "s-curve-r8.toml"), "--ts", "-12", "--law", "backstepping"]
     code, lines = sim(args, capsys)
-    assert code != 0
-    assert not any(line.split()[6:7] == ["ok"] for line in lines if line.startswith("backstep"))
+    assert code == 2
+    assert not any(line.startswith("backstepping ") for line in lines)
     scenario = load_scenario(SCENARIOS / "s-curve-r8.toml")
     run = replace(scenario.runs[0], implement=replace(scenario.runs[0].implement, ts=-12.0))
     result = simulate(scenario, run)
