@@ -83,12 +83,15 @@ def test_sim_prints_the_table_and_writes_one_csv_per_run(
 ) -> None:
     out = tmp_path / "runs" / "tele.csv"
     code, stdout, stderr = run_main(["sim", str(scenario_file), "--out", str(out)], capsys)
-    assert code == 0
+    # classical regulates O onto the line, so y_T goes to Ty = -0.5 m: past the daemon's
+    # max_tool_error (0.5 m) the supervisor disengages, and the run FAILs (exit 1)
+    assert code == 1
     assert stderr == ""
     lines = stdout.splitlines()
     assert lines[0] == "scenario cli-short: 20 m straight at 2 m/s"
     assert lines[1].split() == ["law", "Ts", "Ty", "median", "p95", "max", "end", "hold-ticks"]
-    assert lines[-1].startswith("|y_T| in metres")
+    assert lines[-2].startswith("|y_T| in metres")
+    assert lines[-1] == "FAIL: 1 of 2 runs (judged as the daemon would)"
 
     scenario = load_scenario(scenario_file)
     for run in scenario.runs:
@@ -100,7 +103,8 @@ def test_sim_prints_the_table_and_writes_one_csv_per_run(
         assert [float(v) for v in fields[3:6]] == pytest.approx(
             [stats.median, stats.p95, stats.max], abs=5e-4
         )
-        assert fields[6] == "ok"
+        assert fields[6] == ("ok" if run.law is LawName.BACKSTEPPING else "FAIL")
+        assert result.passed is (run.law is LawName.BACKSTEPPING)
         assert int(fields[7]) == result.cannot_command_ticks
 
         file = out.with_name(f"tele-{run.law.value}-ts-2.50-ty-0.50.csv")
@@ -196,12 +200,14 @@ def test_sim_checks_overridden_runs_as_the_daemon_would(
     assert code == 2
     assert stdout == ""
     assert "k_y 0.21 with Ts -5 m: unstable, backstepping needs k_y < 0.20 /m" in stderr
-    # the classical family's loop does not contain Ts: the same implement runs
+    # the classical family's loop does not contain Ts: the same implement runs (and is judged:
+    # T starts behind the path's start and swings past the daemon's 0.5 m, exit 1)
     code, stdout, _ = run_main(
         ["sim", str(scenario_file), "--law", "classical", "--ts", "-5"], capsys
     )
-    assert code == 0
-    assert any(line.startswith("classical ") for line in stdout.splitlines())
+    assert code == 1
+    row = next(line for line in stdout.splitlines() if line.startswith("classical "))
+    assert row.split()[6] == "FAIL"
 
 
 def test_sim_uses_the_daemons_h5_policy(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -228,8 +234,11 @@ def test_sim_uses_the_daemons_h5_policy(tmp_path: Path, capsys: pytest.CaptureFi
     assert "law backstepping needs H5" in stderr
     for law in ("classical", "line-shift"):  # they regulate O: H5 is not theirs
         code, stdout, stderr = run_main(["sim", str(file), "--law", law], capsys)
-        assert code == 0, stderr
-        assert any(line.startswith(f"{law} ") for line in stdout.splitlines())
+        # run, not refused; judged as the daemon would, T swings out past 0.5 m in the turn
+        assert code == 1, stderr
+        row = next(line for line in stdout.splitlines() if line.startswith(f"{law} "))
+        assert row.split()[6] == "FAIL"
+        assert "tool_deviation" in stdout
 
 
 # ---- bad input: one line, exit 2, no traceback --------------------------------------------------
@@ -281,7 +290,9 @@ def test_report_writes_the_figures(
     scenario_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "tele.csv"
-    assert main(["sim", str(scenario_file), "--out", str(out)]) == 0
+    assert (
+        main(["sim", str(scenario_file), "--out", str(out)]) == 1
+    )  # classical FAILs (y_T -> Ty), the CSVs are written all the same
     front = tmp_path / "front.csv"
     assert (
         main(
