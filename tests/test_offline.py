@@ -166,9 +166,14 @@ def test_telemetry_rows_on_a_straight(
         assert row.ang_err == pytest.approx(row.psi, abs=1e-12)
         assert row.curvature == 0.0
         assert row.segment == "L1"
-        # the vehicle starts from rest: v = 0 at the first tick, where no law can command
+        # the vehicle starts from rest: v = 0 at the first tick, where no law can command: the
+        # daemon HOLDs the measured angle there, sent enabled, so delta_cmd is that angle
         assert row.v == (2.0 if index else 0.0)
-        assert (row.delta_cmd is None) == (index == 0)
+        assert row.delta_cmd is not None
+        if index == 0:
+            assert row.delta_cmd == row.delta_meas
+            assert result.law_columns[0].endswith(",speed-too-low,hold")
+        assert result.supervisor[index] == ("engaged", "")
         assert row.delta_cmd is None or abs(row.delta_cmd) <= limit + 1e-12
         assert abs(row.delta_meas) <= limit + 1e-12
         # exact T lateral on a straight

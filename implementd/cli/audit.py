@@ -59,6 +59,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"{law}: {count} rows not recomputed: {NOT_RECOMPUTABLE[LawName(law)]}")
     if tally.sent_checked:
         print(f"delta_cmd compared with law_angle on {tally.sent_checked} rows")
+    if tally.supervisor_checked:
+        print(
+            f"mode, fault, command_kind and delta_cmd checked against the supervisor's "
+            f"contract on {tally.supervisor_checked} rows"
+        )
+    elif tally.rows:
+        print("no mode/fault columns (a file written before they were logged): not checked")
     changes = telemetry.meta.get("changes", [])
     if "settings" in telemetry.meta:
         print(

@@ -20,6 +20,17 @@ What is compared, per row (:func:`audit_record`):
   any of these, or a command logged where the law refuses (or the reverse), is an infinite
   discrepancy (it names the field).
 
+The supervisor's columns (``mode``, ``fault``, ``command_kind``, whether ``delta_cmd`` is
+filled; :func:`supervisor_mismatch`) are checked on every row against what
+:meth:`~implementd.core.supervisor.Supervisor.step` guarantees of one decision, whatever the
+inputs were (its module doc, "Modes" and "Command contract"): ENGAGED is the only mode that
+commands (LAW or HOLD) and it commands on every tick (a fault in ENGAGED goes to FAULT in the
+same step), ENGAGED and READY have no fault, STANDBY has one (without a fault it is READY in
+the same step); a DISABLED tick sends nothing enabled, a HOLD tick its latched angle. FAULT
+may show no fault (its minimum hold). Which fault is the first root, and when a mode changes,
+depend on inputs the file does not hold: not checked. A contradiction is an infinite
+discrepancy naming the columns.
+
 Laws: classical, desired-deviation, line-shift, backstepping (plain or in their sliding form,
 :mod:`implementd.core.sliding_laws`) and predictive (from the logged preview) are recomputed.
 ``mpc`` is not: its OSQP solve is warm-started from the previous tick's solution and stops
@@ -42,6 +53,7 @@ from implementd.core.controller import ControlSettings, evaluate_law
 from implementd.core.laws import CannotCommand, Deviation, LawName, Measurement
 from implementd.core.predictive import CurvaturePreview
 from implementd.core.sliding_laws import SlidingAngles
+from implementd.core.supervisor import CommandKind, Fault, Mode
 
 __all__ = [
     "DELTA_CMD_RESOLUTION",
@@ -50,10 +62,12 @@ __all__ = [
     "AuditVerdict",
     "LawRecord",
     "SidecarTimeline",
+    "SupervisorColumns",
     "Worst",
     "audit_record",
     "row_settings",
     "sidecar_mismatch",
+    "supervisor_mismatch",
     "tool_source",
 ]
 
@@ -272,6 +286,45 @@ def _text(reason: CannotCommand | None) -> str:
     return "(none)" if reason is None else reason.value
 
 
+class SupervisorColumns(NamedTuple):
+    """One row's supervisor columns: ``mode``, ``fault`` and ``command_kind`` as written, and
+    whether ``delta_cmd`` (the angle sent enabled) is filled."""
+
+    mode: str
+    fault: str
+    command_kind: str
+    sent: bool
+
+
+_MODES = frozenset(mode.value for mode in Mode)
+_FAULTS = frozenset(fault.value for fault in Fault)
+_KINDS = frozenset(kind.value for kind in CommandKind)
+
+
+def supervisor_mismatch(row: SupervisorColumns) -> str:
+    """ "" when the row's supervisor columns are a decision the supervisor can make (module
+    doc), else the first contradiction."""
+    mode, fault, kind = row.mode, row.fault, row.command_kind
+    if mode not in _MODES:
+        return f"mode {mode!r} is not a supervisor mode"
+    if fault and fault not in _FAULTS:
+        return f"fault {fault!r} is not a supervisor fault"
+    if kind not in _KINDS:
+        return f"command_kind {kind!r} is not law, hold or disabled"
+    engaged = mode == Mode.ENGAGED.value
+    if engaged != (kind != CommandKind.DISABLED.value):
+        return f"command_kind {kind} in mode {mode}: only engaged commands, and always"
+    if fault and mode in (Mode.ENGAGED.value, Mode.READY.value):
+        return f"fault {fault} in mode {mode}, which has none"
+    if not fault and mode == Mode.STANDBY.value:
+        return "mode standby without a fault (it would be ready)"
+    if kind == CommandKind.DISABLED.value and row.sent:
+        return "delta_cmd filled on a disabled tick"
+    if kind == CommandKind.HOLD.value and not row.sent:
+        return "delta_cmd empty on a hold tick (the held angle is sent)"
+    return ""
+
+
 # Half a unit of the delta_cmd column's last digit (6 decimals), plus rounding slack: how far
 # the command sent may differ from the law's in the file without having been changed.
 DELTA_CMD_RESOLUTION = 0.5e-6 + 1e-12
@@ -287,6 +340,7 @@ class AuditTally:
     recomputed: dict[str, int] = field(default_factory=dict)  # rows per law
     not_recomputed: dict[str, int] = field(default_factory=dict)
     sent_checked: int = 0  # rows whose delta_cmd was compared with law_angle
+    supervisor_checked: int = 0  # rows whose supervisor columns were checked
     over_tolerance: int = 0
     worst: Worst = field(default_factory=lambda: Worst(0.0, 0, math.nan, ""))
 
@@ -297,12 +351,19 @@ class AuditTally:
         line: int,
         t: float,
         recorded: Mapping[str, object] | None = None,
+        supervisor: SupervisorColumns | None = None,
     ) -> AuditVerdict | None:
-        """One row: its law evaluation (None: none), the command it sent (``delta_cmd``) and
-        the settings the sidecar says were in force at ``t`` (None: no record)."""
+        """One row: its law evaluation (None: none), the command it sent (``delta_cmd``), the
+        settings the sidecar says were in force at ``t`` (None: no record) and its supervisor
+        columns (None: a file without them)."""
         self.rows += 1
+        contradiction = ""
+        if supervisor is not None:
+            self.supervisor_checked += 1
+            contradiction = supervisor_mismatch(supervisor)
         if record is None:
             self.without_law += 1
+            self._note(math.inf if contradiction else 0.0, contradiction, line, t)
             return None
         verdict = audit_record(record)
         if recorded is not None and verdict.discrepancy == 0.0:
@@ -320,10 +381,15 @@ class AuditTally:
             if excess > discrepancy:
                 discrepancy = excess
                 detail = f"delta_cmd {sent!r} is not law_angle {record.angle!r}"
+        if contradiction and discrepancy != math.inf:
+            discrepancy, detail = math.inf, contradiction
+        self._note(discrepancy, detail, line, t)
+        return verdict
+
+    def _note(self, discrepancy: float, detail: str, line: int, t: float) -> None:
         if math.isnan(discrepancy):
             discrepancy = math.inf
         if not discrepancy <= self.tolerance:
             self.over_tolerance += 1
         if discrepancy > self.worst.discrepancy:
             self.worst = Worst(discrepancy, line, t, detail)
-        return verdict

@@ -29,6 +29,7 @@ from implementd.core.audit import (
     AuditTally,
     LawRecord,
     SidecarTimeline,
+    SupervisorColumns,
     row_settings,
     tool_source,
 )
@@ -48,7 +49,12 @@ from implementd.core.laws import (
 from implementd.core.predictive import CurvaturePreview, PredictiveGains, Profile
 from implementd.core.sliding_laws import SlidingAngles
 from implementd.errors import ImplementdError, TelemetryError
-from implementd.formats.telemetry import Telemetry, read_telemetry
+from implementd.formats.telemetry import (
+    SLIDING_HEADER,
+    SUPERVISOR_HEADER,
+    Telemetry,
+    read_telemetry,
+)
 
 if TYPE_CHECKING:
     from pathlib import Path as Path_
@@ -58,6 +64,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LAW_HEADER",
+    "TICK_HEADER",
     "LawColumns",
     "LawRecordReader",
     "audit_file",
@@ -94,6 +101,10 @@ OUTPUT_HEADER: tuple[str, ...] = (
     "command_kind",
 )
 LAW_HEADER: tuple[str, ...] = (*SETTINGS_HEADER, *INPUT_HEADER, *OUTPUT_HEADER)
+# What the daemon and the simulator both write after the base columns, in this order: the
+# supervisor's mode and first root fault, the sliding observer's estimate and the law's form,
+# the law columns (docs/telemetry.md). The simulator adds its truth columns after these.
+TICK_HEADER: tuple[str, ...] = (*SUPERVISOR_HEADER, *SLIDING_HEADER, *LAW_HEADER)
 
 # PredictiveGains fields in the ``predictive`` column, in this order.
 _PREDICTIVE_FIELDS: tuple[str, ...] = (
@@ -439,13 +450,25 @@ def audit_file(file: str | Path_, tolerance: float) -> tuple[AuditTally, Telemet
     times = telemetry.columns["t"]
     sent = telemetry.columns["delta_cmd"]
     timeline = _timeline(telemetry.meta, file)
+    # A file written before the simulator logged them has no mode/fault: not checked.
+    modes, faults = (extra.get(name) for name in SUPERVISOR_HEADER)
+    kinds = extra["command_kind"]
     for index in range(len(telemetry)):
         line = index + 2
         record = reader({name: values[index] for name, values in columns}, f"{file}:{line}")
         command = float(sent[index])
         t = float(times[index])
         recorded = None if timeline is None else timeline.at(t)
-        tally.add(record, command if math.isfinite(command) else None, line, t, recorded)
+        supervisor = (
+            None
+            if modes is None or faults is None
+            else SupervisorColumns(
+                modes[index], faults[index], kinds[index], not math.isnan(command)
+            )
+        )
+        tally.add(
+            record, command if math.isfinite(command) else None, line, t, recorded, supervisor
+        )
     return tally, telemetry
 
 

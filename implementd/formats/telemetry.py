@@ -21,6 +21,7 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from implementd.core.supervisor import Fault, first_root
 from implementd.errors import TelemetryError
 
 TELEMETRY_HEADER: tuple[str, ...] = (
@@ -38,6 +39,18 @@ TELEMETRY_HEADER: tuple[str, ...] = (
     "delta_meas",
     "v",
 )
+
+# The supervisor's columns, in the daemon's and the simulator's files alike (docs/telemetry.md).
+SUPERVISOR_HEADER: tuple[str, ...] = ("mode", "fault")
+# The sliding observer's estimate and the law's form (core.sliding_laws.Compensation).
+SLIDING_HEADER: tuple[str, ...] = ("beta_rear", "beta_front", "compensation")
+
+
+def first_fault(faults: frozenset[Fault]) -> str:
+    """The ``fault`` column: the first root fault in :class:`Fault` order (as CTRL_STATUS
+    reports it, :func:`~implementd.core.supervisor.first_root`), or ""."""
+    root = first_root(faults)
+    return "" if root is None else root.value
 
 
 @dataclass(frozen=True, slots=True)

@@ -65,10 +65,15 @@ from structlog.typing import FilteringBoundLogger
 from implementd.core.connection import Snapshot
 from implementd.core.controller import ControlSettings
 from implementd.core.path import Path as TrackPath
-from implementd.core.supervisor import Fault, first_root
 from implementd.errors import ConfigError
-from implementd.formats.audit import LAW_HEADER, LawColumns, path_fields, settings_fields
-from implementd.formats.telemetry import TELEMETRY_HEADER, TelemetryRow, meta_path
+from implementd.formats.audit import (
+    LAW_HEADER,
+    TICK_HEADER,
+    LawColumns,
+    path_fields,
+    settings_fields,
+)
+from implementd.formats.telemetry import TELEMETRY_HEADER, TelemetryRow, first_fault, meta_path
 
 __all__ = [
     "DAEMON_TELEMETRY_HEADER",
@@ -80,15 +85,7 @@ __all__ = [
     "row_from_snapshot",
 ]
 
-DAEMON_TELEMETRY_HEADER: tuple[str, ...] = (
-    *TELEMETRY_HEADER,
-    "mode",
-    "fault",
-    "beta_rear",
-    "beta_front",
-    "compensation",
-    *LAW_HEADER,
-)
+DAEMON_TELEMETRY_HEADER: tuple[str, ...] = (*TELEMETRY_HEADER, *TICK_HEADER)
 
 ESTIMATES_NOTE = (
     "daemon telemetry: x, y, psi, v, s, lat_err, ang_err, curvature and tool_err are the "
@@ -102,12 +99,6 @@ _NO_LAW_COLUMNS = "," * (len(LAW_HEADER) - 1)
 
 # --------------------------------------------------------------------------------------------
 # Rows (pure)
-
-
-def first_fault(faults: frozenset[Fault]) -> str:
-    """The first root fault in :class:`Fault` order (as CTRL_STATUS reports it), or ""."""
-    root = first_root(faults)
-    return "" if root is None else root.value
 
 
 def _number(value: float | None) -> float:

@@ -13,7 +13,10 @@ HOLD, otherwise the measured angle (DISABLED: the ECU in manual); where the supe
 disengage, the run stops, and its verdict says why, where and when.
 
 Ground truth for telemetry is computed from the true pose with separate path trackers for O and
-for T, so ``tool_err`` is the exact y_T whatever the law used.
+for T, so ``tool_err`` is the exact y_T whatever the law used. Every row also carries what the
+daemon's telemetry has for the same tick (:data:`SIM_EXTRA_HEADER`): the supervisor's mode and
+first root fault, ``delta_cmd`` as sent enabled (the law's angle, or HOLD's latched one), the
+observer's estimate and the law columns; then the true sliding angles.
 """
 
 from __future__ import annotations
@@ -35,8 +38,8 @@ from implementd.core.path import MatchStatus, PathMatch, PathTracker
 from implementd.core.sliding import SlidingObserver, SlidingObserverConfig
 from implementd.core.sliding_laws import Compensation
 from implementd.core.supervisor import CommandKind
-from implementd.formats.audit import LAW_HEADER, LawColumns, path_fields, settings_fields
-from implementd.formats.telemetry import TelemetryRow, write_telemetry
+from implementd.formats.audit import TICK_HEADER, LawColumns, path_fields, settings_fields
+from implementd.formats.telemetry import TelemetryRow, first_fault, write_telemetry
 from implementd.sim.dynamic import DynamicVehicle, Ground, slope_equilibrium
 from implementd.sim.judge import RunJudge, Verdict, offline_inputs
 from implementd.sim.motion_heading import SimulatedMotionHeading
@@ -55,6 +58,8 @@ class RunResult:
     meta: dict[str, object] = field(default_factory=dict)
     sliding: tuple[SlidingSample, ...] = ()
     law_columns: tuple[str, ...] = ()  # per row: formats.audit's law columns (empty: none)
+    # per row: the supervisor's mode and first root fault, as the daemon's telemetry has them
+    supervisor: tuple[tuple[str, str], ...] = ()
     verdict: Verdict | None = None  # None: not judged (the offline limit, sim.optimal)
 
     @property
@@ -244,6 +249,7 @@ def simulate(
     rows: list[TelemetryRow] = []
     extras: list[SlidingSample] = []
     law_columns: list[str] = []
+    supervisor: list[tuple[str, str]] = []
     format_law = LawColumns()
     cannot_command = 0
     saturated = 0
@@ -351,6 +357,9 @@ def simulate(
             else None
         )
         judge.observe(decision, t, s_now, tool_err, saturated_now)
+        # delta_cmd as the daemon's: what is sent enabled (the law's angle, HOLD's latched one)
+        held = decision.command is CommandKind.HOLD
+        sent = angle if held or command_angle is not None else None
         rows.append(
             truth_row(
                 t,
@@ -358,10 +367,11 @@ def simulate(
                 true_pose,
                 scenario.segment_at(match_o.s),
                 tool_err,
-                (command_angle, steering_measured, speed_measured),
+                (sent, steering_measured, speed_measured),
             )
         )
         law_columns.append(format_law(settings, result, decision.command.value))
+        supervisor.append((decision.mode.value, first_fault(decision.faults)))
         true_beta = (
             dynamic.sliding_angles() if dynamic is not None else (vehicle_model.side_slip, 0.0)
         )
@@ -418,33 +428,33 @@ def simulate(
         meta=meta,
         sliding=tuple(extras),
         law_columns=tuple(law_columns),
+        supervisor=tuple(supervisor),
         verdict=judge.verdict(),
     )
 
 
-SIM_EXTRA_HEADER: tuple[str, ...] = (
-    "true_beta_rear",
-    "true_beta_front",
-    "beta_rear",
-    "beta_front",
-    "compensation",
-    *LAW_HEADER,
-)
+# The daemon's columns after the base ones (the same names, order and encoding: a daemon's
+# header is a prefix of a simulator's), then the truth the daemon does not have.
+SIM_EXTRA_HEADER: tuple[str, ...] = (*TICK_HEADER, "true_beta_rear", "true_beta_front")
 
 
 def write_result(file: str | os.PathLike[str], result: RunResult) -> None:
-    """``result``'s telemetry file and sidecar: the truth, the sliding angles (true and as the
-    observer estimated them) and the law columns (docs/telemetry.md)."""
+    """``result``'s telemetry file and sidecar: the truth, the supervisor's mode and first root
+    fault, the observer's sliding angles and the law's form, the law columns, then the true
+    sliding angles (docs/telemetry.md)."""
 
     def angle(value: float | None) -> str:
         return "" if value is None or not math.isfinite(value) else f"{value:.6f}"
 
     extra: tuple[str, ...] = ()
-    if result.law_columns and len(result.sliding) == len(result.rows):
+    count = len(result.rows)
+    if result.law_columns and len(result.sliding) == len(result.supervisor) == count:
         extra = tuple(
-            f"{angle(b.beta_rear)},{angle(b.beta_front)},{angle(b.estimate_rear)},"
-            f"{angle(b.estimate_front)},{b.compensation.value},{law}"
-            for b, law in zip(result.sliding, result.law_columns, strict=True)
+            f"{mode},{fault},{angle(b.estimate_rear)},{angle(b.estimate_front)},"
+            f"{b.compensation.value},{law},{angle(b.beta_rear)},{angle(b.beta_front)}"
+            for (mode, fault), b, law in zip(
+                result.supervisor, result.sliding, result.law_columns, strict=True
+            )
         )
     write_telemetry(
         file,
