@@ -22,9 +22,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_io_telemetry_writer import closed_loop, numbered_row, run, writer
+from test_supervisor import ACTIONS, TH, _inputs
 
 from implementd.cli import main
-from implementd.core.audit import AuditTally, LawRecord, audit_record
+from implementd.core.audit import (
+    AuditTally,
+    LawRecord,
+    SupervisorColumns,
+    audit_record,
+    supervisor_mismatch,
+)
 from implementd.core.connection import Connection
 from implementd.core.controller import ControlSettings, TickResult, evaluate_law
 from implementd.core.geometry import ImplementGeometry
@@ -39,6 +46,7 @@ from implementd.core.laws import (
 )
 from implementd.core.predictive import CurvaturePreview
 from implementd.core.sliding_laws import SlidingAngles
+from implementd.core.supervisor import CommandKind, Supervisor
 from implementd.formats.audit import (
     LAW_HEADER,
     LawColumns,
@@ -46,7 +54,7 @@ from implementd.formats.audit import (
     format_preview,
     parse_preview,
 )
-from implementd.formats.telemetry import meta_path, read_telemetry
+from implementd.formats.telemetry import first_fault, meta_path, read_telemetry
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -310,6 +318,117 @@ def test_simulator_output_audits_to_zero_and_keeps_the_truth(
     meta = json.loads(meta_path(file).read_text(encoding="utf-8"))
     assert meta["settings"]["law"] == "desired-deviation"
     assert meta["settings"]["slip_compensation"] is True
+
+
+# ---- the supervisor's columns ------------------------------------------------------------------
+
+
+def test_rows_contradicting_the_supervisor_are_found_and_named(
+    daemon_run: FilePath, tmp_path: FilePath, capsys: pytest.CaptureFixture[str]
+) -> None:
+    header, rows, col, k = engaged_row(daemon_run)
+    code, out, _ = audit(str(daemon_run), capsys=capsys)
+    assert code == 0
+    assert any(f"the supervisor's contract on {len(rows)} rows" in line for line in out)
+    changes = {
+        "ready while commanding": {"mode": "ready"},
+        "a fault while engaged": {"fault": "gnss_stale"},
+        "faulted but commanding": {"mode": "fault", "fault": "gnss_stale"},
+        "disabled but sent": {"command_kind": "disabled"},
+        "not a mode": {"mode": "armed"},
+        "not a fault": {"fault": "gremlins"},
+    }
+    for name, change in changes.items():
+        tampered = [list(row) for row in rows]
+        for column, value in change.items():
+            tampered[k][col[column]] = value
+        file = tmp_path / f"{name.replace(' ', '-')}.csv"
+        write_rows(file, header, tampered)
+        code, out, _ = audit(str(file), capsys=capsys)
+        assert code == 1, (name, out)
+        assert out[-1].startswith(f"largest discrepancy: inf rad at line {k + 2} "), (name, out)
+        assert out[-2] == "1 rows over the tolerance 1e-09 rad", name
+    # A row without a law evaluation (law_y empty) is checked too: engaged but disabled.
+    tampered = [list(row) for row in rows]
+    tampered[k][col["law_y"]] = ""
+    tampered[k][col["command_kind"]] = "disabled"
+    write_rows(tmp_path / "no-law.csv", header, tampered)
+    code, out, _ = audit(str(tmp_path / "no-law.csv"), capsys=capsys)
+    assert code == 1
+    assert any(line.endswith(", 1 rows without one") for line in out)
+    assert out[-1] == (
+        f"largest discrepancy: inf rad at line {k + 2} (t {float(rows[k][col['t']]):.4f} s): "
+        "command_kind disabled in mode engaged: engaged always commands (law or hold), "
+        "no other mode does"
+    )
+
+
+def test_a_file_without_supervisor_columns_is_audited_and_says_so(
+    tmp_path: FilePath, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A simulator file written before the mode/fault columns: its law columns still audit.
+    file = tmp_path / "run.csv"
+    scenario = REPO / "config" / "scenarios" / "live-short.toml"
+    main(["sim", str(scenario), "--law", "backstepping", "--out", str(file)])
+    capsys.readouterr()
+    header, rows = rows_of(file)
+    keep = [i for i, name in enumerate(header) if name not in ("mode", "fault")]
+    old = tmp_path / "old.csv"
+    write_rows(old, [header[i] for i in keep], [[row[i] for i in keep] for row in rows])
+    code, out, _ = audit(str(old), capsys=capsys)
+    assert code == 0
+    assert "no mode/fault columns (a file written before they were logged): not checked" in out
+    assert out[-1] == "largest discrepancy: 0 rad"
+
+
+@settings(max_examples=300, deadline=None)
+@given(actions=ACTIONS)
+def test_every_decision_of_the_supervisor_passes_the_check(
+    actions: list[tuple[str, float, dict[str, object]]],
+) -> None:
+    # Soundness: whatever the inputs and requests, no decision the supervisor makes is called a
+    # contradiction (rows written as the daemon writes them: the first root fault, delta_cmd
+    # filled when enabled).
+    sup = Supervisor()
+    clock = 0.0
+    for kind, dt, overrides in [("step", 0.0, {}), ("step", TH.fix_debounce, {}), *actions]:
+        now = clock + dt
+        if math.isfinite(now):
+            clock = now
+        if kind == "engage":
+            sup.request_engage(now)
+        elif kind == "disengage":
+            sup.request_disengage(now)
+        else:
+            d = sup.step(_inputs(now, overrides), now)
+            row = SupervisorColumns(d.mode.value, first_fault(d.faults), d.command.value, d.enabled)
+            assert supervisor_mismatch(row) == "", (d, row)
+
+
+def test_the_supervisor_check_closed_form() -> None:
+    law, hold, off = CommandKind.LAW.value, CommandKind.HOLD.value, CommandKind.DISABLED.value
+    ok = [
+        ("engaged", "", law, True),
+        ("engaged", "", hold, True),
+        ("ready", "", off, False),
+        ("standby", "h5_violated", off, False),
+        ("fault", "", off, False),  # held in FAULT after the cause cleared
+        ("fault", "gnss_stale", off, False),
+    ]
+    for mode, fault, kind, sent in ok:
+        assert supervisor_mismatch(SupervisorColumns(mode, fault, kind, sent)) == ""
+    bad = {
+        ("ready", "", law, True): "no other mode does",
+        ("engaged", "", off, False): "engaged always commands",
+        ("engaged", "off_path", law, True): "which has none",
+        ("ready", "no_path", off, False): "which has none",
+        ("standby", "", off, False): "it would be ready",
+        ("fault", "gnss_stale", off, True): "delta_cmd filled on a disabled tick",
+        ("engaged", "", hold, False): "delta_cmd empty on a hold tick",
+        ("engaged", "", "measured", True): "is not law, hold or disabled",
+    }
+    for (mode, fault, kind, sent), words in bad.items():
+        assert words in supervisor_mismatch(SupervisorColumns(mode, fault, kind, sent))
 
 
 def test_audit_imports_nothing_heavy_to_build_its_parser() -> None:

@@ -22,7 +22,9 @@ from implementd.cli import main
 from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
 from implementd.core.supervisor import Fault, Mode
 from implementd.errors import ScenarioError
-from implementd.sim.offline import RunResult, error_stats, simulate, tool_errors
+from implementd.formats.telemetry import read_telemetry
+from implementd.io.telemetry_writer import DAEMON_TELEMETRY_HEADER
+from implementd.sim.offline import RunResult, error_stats, simulate, tool_errors, write_result
 from implementd.sim.scenario import Judging, Scenario, load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
@@ -315,6 +317,58 @@ def test_a_gnss_outage_disengages_at_the_supervisors_threshold(tmp_path: Path) -
         (Mode.ENGAGED, Mode.FAULT),
     ]
     assert dict(result.verdict.faults)[Fault.GNSS_STALE] == pytest.approx(2.16)
+
+
+def test_the_telemetry_shows_the_mode_change_and_the_fault_at_their_tick(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The outage above, through `sim --out`: every row carries the supervisor's mode and first
+    # root fault as the daemon's telemetry writes them (same columns, same encoding); engaged
+    # and fault-free up to t = 2.14 s, then the tick at 2.16 s: fault, gnss_stale (the root;
+    # fix_unsettled, off_path and tool_deviation are its symptoms), disabled, nothing sent.
+    file = write(tmp_path, straight(30.0), ["backstepping"])
+    file.write_text(
+        file.read_text() + '\n[[events]]\nkind = "gnss-outage"\nat_t = 2.0\nduration = 1.0\n'
+    )
+    out = tmp_path / "outage.csv"
+    code, _ = sim([str(file), "--out", str(out)], capsys)
+    assert code == 1
+    header = out.read_text(encoding="utf-8").splitlines()[0].split(",")
+    assert tuple(header[: len(DAEMON_TELEMETRY_HEADER)]) == DAEMON_TELEMETRY_HEADER
+    telemetry = read_telemetry(out)
+    t = telemetry.columns["t"]
+    modes, faults = telemetry.extra["mode"], telemetry.extra["fault"]
+    kinds = telemetry.extra["command_kind"]
+    last = len(telemetry) - 1
+    assert t[last] == pytest.approx(2.16)
+    assert set(modes[:last]) == {"engaged"}
+    assert set(faults[:last]) == {""}
+    assert set(kinds[:last]) <= {"law", "hold"}
+    assert (modes[last], faults[last], kinds[last]) == ("fault", "gnss_stale", "disabled")
+    assert math.isnan(telemetry.columns["delta_cmd"][last])
+    # ... and the file audits to 0, its supervisor columns included.
+    assert main(["audit", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert any(f"the supervisor's contract on {len(telemetry)} rows" in line for line in lines)
+    assert lines[-1] == "largest discrepancy: 0 rad"
+
+
+def test_a_run_never_engaged_logs_standby_and_the_root_fault(tmp_path: Path) -> None:
+    # H5 fails on the tight path: standby on every row, the fault column h5_violated (the root;
+    # law_cannot_command is its symptom), as CTRL_STATUS and the daemon's telemetry report it;
+    # once the uncommanded vehicle leaves the path, off_path (a root too, first in Fault order).
+    file = write(tmp_path, tight(2.4), ["backstepping"])
+    result = run_of(load_scenario(file, check_runs=False), LawName.BACKSTEPPING)
+    assert result.rows
+    assert result.supervisor[0] == ("standby", "h5_violated")
+    assert {mode for mode, _ in result.supervisor} == {"standby"}
+    assert {fault for _, fault in result.supervisor} == {"h5_violated", "off_path"}
+    for row, (_, fault) in zip(result.rows, result.supervisor, strict=True):
+        if abs(row.lat_err) < 0.9:  # the truth; the supervisor judges the estimate (1 m)
+            assert fault == "h5_violated"
+    out = tmp_path / "refused.csv"
+    write_result(out, result)
+    assert main(["audit", str(out)]) == 0
 
 
 def test_a_healthy_run_is_engaged_from_its_first_tick_and_passes(

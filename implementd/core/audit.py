@@ -313,7 +313,10 @@ def supervisor_mismatch(row: SupervisorColumns) -> str:
         return f"command_kind {kind!r} is not law, hold or disabled"
     engaged = mode == Mode.ENGAGED.value
     if engaged != (kind != CommandKind.DISABLED.value):
-        return f"command_kind {kind} in mode {mode}: only engaged commands, and always"
+        return (
+            f"command_kind {kind} in mode {mode}: engaged always commands (law or hold), "
+            "no other mode does"
+        )
     if fault and mode in (Mode.ENGAGED.value, Mode.READY.value):
         return f"fault {fault} in mode {mode}, which has none"
     if not fault and mode == Mode.STANDBY.value:
