@@ -4,7 +4,7 @@ Theory of operation
 -------------------
 Rows. :func:`row_from_snapshot` turns one tick (:class:`~implementd.core.connection.Snapshot`)
 into the simulator's telemetry row (:mod:`implementd.formats.telemetry`: SI units, angles in
-radians) plus ``mode`` (the supervisor's mode), ``fault`` (the first active fault, in the order
+radians) plus ``mode`` (the supervisor's mode), ``fault`` (the first root fault, in the order
 of :class:`~implementd.core.supervisor.Fault`, or empty) and the sliding observer's
 ``beta_rear``, ``beta_front`` (rad, empty before its first epoch) and ``compensation`` (the
 law's form: off, active, plain-not-converged, ...; :mod:`implementd.core.sliding_laws`). Unlike the
