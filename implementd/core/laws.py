@@ -117,7 +117,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import StrEnum
 from types import MappingProxyType
 from typing import TYPE_CHECKING, ClassVar
@@ -151,7 +151,9 @@ __all__ = [
     "classical",
     "compute_command",
     "desired_deviation",
+    "finish",
     "line_shift",
+    "refuse",
     "theoretical_settling_distance",
 ]
 
@@ -175,6 +177,12 @@ class LawName(StrEnum):
 def _require_positive(key: str, value: float) -> None:
     if not (math.isfinite(value) and value > 0.0):
         raise ConfigError(key, f"must be finite and > 0, got {value!r}")
+
+
+def _require_positive_gains(section: str, gains: BacksteppingGains | ClassicalGains) -> None:
+    """Construction only requires every gain (each key of ``RANGES``) finite and > 0."""
+    for key in gains.RANGES:
+        _require_positive(f"{section}.{key}", getattr(gains, key))
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,8 +225,7 @@ class BacksteppingGains:
     )
 
     def __post_init__(self) -> None:
-        _require_positive("backstepping.k_y", self.k_y)
-        _require_positive("backstepping.k_theta", self.k_theta)
+        _require_positive_gains("backstepping", self)
 
 
 @dataclass(frozen=True, slots=True)
@@ -237,8 +244,7 @@ class ClassicalGains:
     )
 
     def __post_init__(self) -> None:
-        _require_positive("classical.kp", self.kp)
-        _require_positive("classical.kd", self.kd)
+        _require_positive_gains("classical", self)
 
     @classmethod
     def from_settling_distance(
@@ -367,17 +373,15 @@ def _diagnostics_finite(d: LawDiagnostics) -> bool:
     return all(v is None or math.isfinite(v) for v in values)
 
 
-def _refuse(law: LawName, reason: CannotCommand, diagnostics: LawDiagnostics) -> SteeringCommand:
+def refuse(law: LawName, reason: CannotCommand, diagnostics: LawDiagnostics) -> SteeringCommand:
+    """The command of a law that cannot command: no angle, ``reason``, finite diagnostics."""
     if not _diagnostics_finite(diagnostics):
         # Huge-but-finite inputs can overflow an intermediate; never hand inf/NaN out.
         diagnostics = LawDiagnostics(
-            tool_lateral=_finite_or_none(diagnostics.tool_lateral),
-            desired_lateral=_finite_or_none(diagnostics.desired_lateral),
-            tracking_error=_finite_or_none(diagnostics.tracking_error),
-            theta_desired=_finite_or_none(diagnostics.theta_desired),
-            e_theta=_finite_or_none(diagnostics.e_theta),
-            alpha=_finite_or_none(diagnostics.alpha),
-            gamma=_finite_or_none(diagnostics.gamma),
+            **{
+                f.name: _finite_or_none(getattr(diagnostics, f.name))
+                for f in fields(LawDiagnostics)
+            }
         )
     return SteeringCommand(
         law=law,
@@ -389,11 +393,13 @@ def _refuse(law: LawName, reason: CannotCommand, diagnostics: LawDiagnostics) ->
     )
 
 
-def _finish(
+def finish(
     law: LawName, unsaturated: float, limits: SteeringLimits, diagnostics: LawDiagnostics
 ) -> SteeringCommand:
+    """The command of a law that computed ``unsaturated``: saturated to ``limits.max_angle``,
+    or refused (NON_FINITE_RESULT) when it or a diagnostic is not finite."""
     if not (math.isfinite(unsaturated) and _diagnostics_finite(diagnostics)):
-        return _refuse(law, CannotCommand.NON_FINITE_RESULT, diagnostics)
+        return refuse(law, CannotCommand.NON_FINITE_RESULT, diagnostics)
     limit = limits.max_angle
     angle = min(max(unsaturated, -limit), limit)
     return SteeringCommand(
@@ -441,7 +447,7 @@ def _classical_family(
     """The Lenain 2004 law regulating e = y - y_d; ``desired`` computes y_d (None: y_d = 0)."""
     fault = _input_fault(dev, meas, limits)
     if fault is not None:
-        return _refuse(law, fault, LawDiagnostics())
+        return refuse(law, fault, LawDiagnostics())
     y = dev.lateral
     th = dev.angular
     c = dev.curvature
@@ -450,11 +456,11 @@ def _classical_family(
     if desired is not None:
         y_d = desired()
         if y_d is None:
-            return _refuse(law, CannotCommand.H5_VIOLATED, LawDiagnostics(alpha=alpha))
+            return refuse(law, CannotCommand.H5_VIOLATED, LawDiagnostics(alpha=alpha))
     error = y if y_d is None else y - y_d
     diagnostics = LawDiagnostics(desired_lateral=y_d, tracking_error=error, alpha=alpha)
     if not alpha >= limits.min_alpha:
-        return _refuse(law, CannotCommand.ALPHA_SINGULAR, diagnostics)
+        return refuse(law, CannotCommand.ALPHA_SINGULAR, diagnostics)
     cos_t = math.cos(th)
     tan_t = math.tan(th)
     m3_terms = (
@@ -464,7 +470,7 @@ def _classical_family(
         + c * alpha * tan_t * tan_t
     )
     tan_delta = geometry.wheelbase * (cos_t**3 / (alpha * alpha) * m3_terms + c * cos_t / alpha)
-    return _finish(law, math.atan(tan_delta), limits, diagnostics)
+    return finish(law, math.atan(tan_delta), limits, diagnostics)
 
 
 # --------------------------------------------------------------------------------------------
@@ -526,7 +532,7 @@ def backstepping(
     law = LawName.BACKSTEPPING
     fault = _input_fault(dev, meas, limits)
     if fault is not None:
-        return _refuse(law, fault, LawDiagnostics())
+        return refuse(law, fault, LawDiagnostics())
     y = dev.lateral
     th = dev.angular
     c = dev.curvature
@@ -534,15 +540,15 @@ def backstepping(
     wheelbase = geometry.wheelbase
     alpha = 1.0 - c * y
     if _h5_violated(dev, geometry):
-        return _refuse(law, CannotCommand.H5_VIOLATED, LawDiagnostics(alpha=alpha))
+        return refuse(law, CannotCommand.H5_VIOLATED, LawDiagnostics(alpha=alpha))
     if dev.tool_lateral is not None:
         y_t: float | None = dev.tool_lateral
     else:
         y_t = tool_lateral_local_circle(y, th, c, implement)
     if y_t is None:  # only reachable by rounding at the H5 boundary
-        return _refuse(law, CannotCommand.H5_VIOLATED, LawDiagnostics(alpha=alpha))
+        return refuse(law, CannotCommand.H5_VIOLATED, LawDiagnostics(alpha=alpha))
     if not alpha >= limits.min_alpha:
-        return _refuse(
+        return refuse(
             law, CannotCommand.ALPHA_SINGULAR, LawDiagnostics(tool_lateral=y_t, alpha=alpha)
         )
     cos_t = math.cos(th)
@@ -551,14 +557,14 @@ def backstepping(
     turn_factor = 1.0 - gamma * implement.ty
     diagnostics = LawDiagnostics(tool_lateral=y_t, alpha=alpha, gamma=gamma)
     if not abs(turn_factor) >= limits.min_turn_factor:
-        return _refuse(law, CannotCommand.TURN_RADIUS_SINGULAR, diagnostics)
+        return refuse(law, CannotCommand.TURN_RADIUS_SINGULAR, diagnostics)
     theta_d = math.atan((-gains.k_y * y_t / alpha) / turn_factor)
     e_theta = th - theta_d
     diagnostics = LawDiagnostics(
         tool_lateral=y_t, theta_desired=theta_d, e_theta=e_theta, alpha=alpha, gamma=gamma
     )
     tan_delta = wheelbase * (-gains.k_theta * e_theta + c) * cos_t / alpha
-    return _finish(law, math.atan(tan_delta), limits, diagnostics)
+    return finish(law, math.atan(tan_delta), limits, diagnostics)
 
 
 def compute_command(

@@ -54,6 +54,8 @@ from implementd.core.laws import (
     Measurement,
     SteeringCommand,
     SteeringLimits,
+    finish,
+    refuse,
 )
 from implementd.core.predictive import (
     CurvaturePreview,
@@ -277,18 +279,7 @@ class MpcLaw:
         kappa_r = float(solution[0])
         unsaturated = math.atan(wheelbase * kappa_r / math.cos(beta_r) + math.tan(beta_r)) - beta_f
         diagnostics = LawDiagnostics(tool_lateral=e0, alpha=alpha)
-        if not math.isfinite(unsaturated):
-            return _refuse(CannotCommand.NON_FINITE_RESULT, diagnostics)
-        limit = limits.max_angle
-        angle = min(max(unsaturated, -limit), limit)
-        return SteeringCommand(
-            law=LawName.MPC,
-            angle=angle,
-            unsaturated=unsaturated,
-            saturated=angle != unsaturated,
-            cannot_command=None,
-            diagnostics=diagnostics,
-        )
+        return finish(LawName.MPC, unsaturated, limits, diagnostics)
 
     def _solve(
         self,
@@ -347,11 +338,4 @@ class MpcLaw:
 
 
 def _refuse(reason: CannotCommand, diagnostics: LawDiagnostics) -> SteeringCommand:
-    return SteeringCommand(
-        law=LawName.MPC,
-        angle=None,
-        unsaturated=None,
-        saturated=False,
-        cannot_command=reason,
-        diagnostics=diagnostics,
-    )
+    return refuse(LawName.MPC, reason, diagnostics)

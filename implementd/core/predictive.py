@@ -113,6 +113,8 @@ from implementd.core.laws import (
     Measurement,
     SteeringCommand,
     SteeringLimits,
+    finish,
+    refuse,
 )
 from implementd.errors import ConfigError
 
@@ -462,23 +464,7 @@ def equivalent_pd(gains: PredictiveGains, speed: float = 1.0) -> tuple[float, fl
 
 
 def _refuse(reason: CannotCommand, diagnostics: LawDiagnostics) -> SteeringCommand:
-    def finite(v: float | None) -> float | None:
-        return v if v is None or math.isfinite(v) else None
-
-    return SteeringCommand(
-        law=LawName.PREDICTIVE,
-        angle=None,
-        unsaturated=None,
-        saturated=False,
-        cannot_command=reason,
-        diagnostics=LawDiagnostics(
-            tool_lateral=finite(diagnostics.tool_lateral),
-            theta_desired=finite(diagnostics.theta_desired),
-            e_theta=finite(diagnostics.e_theta),
-            alpha=finite(diagnostics.alpha),
-            gamma=finite(diagnostics.gamma),
-        ),
-    )
+    return refuse(LawName.PREDICTIVE, reason, diagnostics)
 
 
 def _curvature_of(delta: float, wheelbase: float, beta_r: float, beta_f: float) -> float:
@@ -627,18 +613,9 @@ def predictive(
         alpha=alpha,
         gamma=gamma,
     )
-    if not (math.isfinite(unsaturated) and all(math.isfinite(x) for x in (th_err, kappa_r, gamma))):
+    if not math.isfinite(kappa_r):  # atan() would fold an infinite kappa_r into +-pi/2
         return _refuse(CannotCommand.NON_FINITE_RESULT, diagnostics)
-    limit = limits.max_angle
-    angle = min(max(unsaturated, -limit), limit)
-    return SteeringCommand(
-        law=LawName.PREDICTIVE,
-        angle=angle,
-        unsaturated=unsaturated,
-        saturated=angle != unsaturated,
-        cannot_command=None,
-        diagnostics=diagnostics,
-    )
+    return finish(LawName.PREDICTIVE, unsaturated, limits, diagnostics)
 
 
 # --------------------------------------------------------------------------------------------

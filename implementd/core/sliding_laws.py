@@ -79,6 +79,7 @@ from implementd.core.laws import (
     SteeringCommand,
     SteeringLimits,
     compute_command,
+    finish,
 )
 from implementd.core.sliding import SlidingEstimate
 
@@ -175,19 +176,7 @@ def compute_command_sliding(
     if virtual.unsaturated is None:
         return virtual
     unsaturated = steering_from_virtual(virtual.unsaturated, sliding)
-    if not math.isfinite(unsaturated):
-        return replace(
-            virtual,
-            angle=None,
-            unsaturated=None,
-            saturated=False,
-            cannot_command=CannotCommand.NON_FINITE_RESULT,
-        )
-    limit = limits.max_angle
-    angle = min(max(unsaturated, -limit), limit)
-    return SteeringCommand(
-        virtual.law, angle, unsaturated, angle != unsaturated, None, virtual.diagnostics
-    )
+    return finish(virtual.law, unsaturated, limits, virtual.diagnostics)
 
 
 class Compensation(StrEnum):
