@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import math
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard, TypeVar
 
 from implementd.core.ranges import Range
 from implementd.errors import ConfigError
+
+_T = TypeVar("_T")
 
 
 def load_toml(path: str | Path, *, error: type[ConfigError] = ConfigError) -> Table:
@@ -94,6 +96,25 @@ class Table:
             for index, item in enumerate(value)
         ]
 
+    def _scalar(
+        self,
+        name: str,
+        default: _T | None,
+        accept: Callable[[object], TypeGuard[_T]],
+        expected: str,
+    ) -> tuple[_T, bool]:
+        """``(value, from_file)``: the value if it is ``expected`` (``accept``), else the
+        default (marked read); missing without a default."""
+        if name not in self._data:
+            if default is None:
+                raise self.fail(name, "missing")
+            self._seen.add(name)
+            return default, False
+        value = self._raw(name)
+        if not accept(value):
+            raise self.fail(name, f"must be {expected}, got {type(value).__name__}")
+        return value, True
+
     def number(
         self,
         name: str,
@@ -109,14 +130,9 @@ class Table:
         ``within`` (a domain type's declared :class:`Range`, unit included) when given."""
         if within is not None:
             low, high, low_open, unit = within.low, within.high, within.low_open, within.unit
-        if name not in self._data:
-            if default is None:
-                raise self.fail(name, "missing")
-            self._seen.add(name)
-            return default
-        value = self._raw(name)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(name, f"must be a number{_unit(unit)}, got {type(value).__name__}")
+        value, given = self._scalar(name, default, _is_number, f"a number{_unit(unit)}")
+        if not given:
+            return value
         number = float(value)
         if not math.isfinite(number):
             raise self.fail(name, f"must be finite, got {number}")
@@ -129,51 +145,27 @@ class Table:
         return number
 
     def integer(self, name: str, default: int | None = None, *, low: int, high: int) -> int:
-        if name not in self._data:
-            if default is None:
-                raise self.fail(name, "missing")
-            self._seen.add(name)
-            return default
-        value = self._raw(name)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(name, f"must be an integer, got {type(value).__name__}")
-        if not low <= value <= high:
+        value, given = self._scalar(name, default, _is_integer, "an integer")
+        if given and not low <= value <= high:
             raise self.fail(name, f"must be in [{low}, {high}], got {value}")
         return value
 
     def string(
         self, name: str, default: str | None = None, *, choices: tuple[str, ...] = ()
     ) -> str:
-        if name not in self._data:
-            if default is None:
-                raise self.fail(name, "missing")
-            self._seen.add(name)
-            return default
-        value = self._raw(name)
-        if not isinstance(value, str):
-            raise self.fail(name, f"must be a string, got {type(value).__name__}")
-        if choices and value not in choices:
+        value, given = self._scalar(name, default, _is_string, "a string")
+        if given and choices and value not in choices:
             raise self.fail(name, f"must be one of {', '.join(choices)}; got {value!r}")
         return value
 
     def boolean(self, name: str, default: bool | None = None) -> bool:
-        if name not in self._data:
-            if default is None:
-                raise self.fail(name, "missing")
-            self._seen.add(name)
-            return default
-        value = self._raw(name)
-        if not isinstance(value, bool):
-            raise self.fail(name, f"must be true or false, got {type(value).__name__}")
-        return value
+        return self._scalar(name, default, _is_boolean, "true or false")[0]
 
     def numbers(self, name: str, *, length: int | None = None, unit: str = "") -> list[float]:
         if name not in self._data:
             raise self.fail(name, "missing")
         value = self._raw(name)
-        if not isinstance(value, list) or not all(
-            isinstance(item, int | float) and not isinstance(item, bool) for item in value
-        ):
+        if not isinstance(value, list) or not all(_is_number(item) for item in value):
             raise self.fail(name, f"must be an array of numbers{_unit(unit)}")
         if length is not None and len(value) != length:
             raise self.fail(name, f"must have {length} numbers, got {len(value)}")
@@ -205,6 +197,22 @@ class Table:
                 unknown[0],
                 "unknown key" + (f" (also: {', '.join(unknown[1:])})" if unknown[1:] else ""),
             )
+
+
+def _is_number(value: object) -> TypeGuard[float]:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _is_integer(value: object) -> TypeGuard[int]:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_string(value: object) -> TypeGuard[str]:
+    return isinstance(value, str)
+
+
+def _is_boolean(value: object) -> TypeGuard[bool]:
+    return isinstance(value, bool)
 
 
 def _unit(unit: str) -> str:
