@@ -736,18 +736,36 @@ class CanProtocol:
     def _dbc_value(self, kind: MessageKind, signal: str, si_value: float, what: str) -> float:
         return _finite(what, si_value) / self._codecs[kind].signals[signal].si
 
+    def _encode_one_value(
+        self,
+        kind: MessageKind,
+        value: tuple[str, float, str],
+        flag_signal: str,
+        flag: bool,
+        counter: RollingCounter | int,
+    ) -> can.Message:
+        """A message of one SI value ``(signal, value, what)``, one 0/1 flag and COUNTER
+        (STEER_CMD, STEER_ANGLE_SENSOR, VEHICLE_SPEED)."""
+        signal, si_value, what = value
+        return self._encode(
+            kind,
+            {
+                signal: self._dbc_value(kind, signal, si_value, what),
+                flag_signal: 1 if flag else 0,
+                "COUNTER": _counter_value(counter),
+            },
+        )
+
     def encode_setpoint(
         self, angle_rad: float, enable: bool, counter: RollingCounter | int
     ) -> can.Message:
         """STEER_CMD: front-wheel angle request (rad, > 0 left), enable, counter, CRC."""
-        kind = MessageKind.STEER_CMD
-        return self._encode(
-            kind,
-            {
-                "STEER_ANGLE_REQ": self._dbc_value(kind, "STEER_ANGLE_REQ", angle_rad, "angle"),
-                "STEER_ENABLE": 1 if enable else 0,
-                "COUNTER": _counter_value(counter),
-            },
+        return self._encode_one_value(
+            MessageKind.STEER_CMD,
+            ("STEER_ANGLE_REQ", angle_rad, "angle"),
+            "STEER_ENABLE",
+            enable,
+            counter,
         )
 
     def encode_status(
@@ -784,26 +802,18 @@ class CanProtocol:
         self, angle_rad: float, valid: bool, counter: RollingCounter | int
     ) -> can.Message:
         """STEER_ANGLE_SENSOR, as the vehicle sends it (simulator, tests)."""
-        kind = MessageKind.STEER_ANGLE_SENSOR
-        return self._encode(
-            kind,
-            {
-                "WHEEL_ANGLE": self._dbc_value(kind, "WHEEL_ANGLE", angle_rad, "angle"),
-                "WHEEL_ANGLE_VALID": 1 if valid else 0,
-                "COUNTER": _counter_value(counter),
-            },
+        return self._encode_one_value(
+            MessageKind.STEER_ANGLE_SENSOR,
+            ("WHEEL_ANGLE", angle_rad, "angle"),
+            "WHEEL_ANGLE_VALID",
+            valid,
+            counter,
         )
 
     def encode_speed(self, speed: float, valid: bool, counter: RollingCounter | int) -> can.Message:
         """VEHICLE_SPEED (m/s, > 0 forward), as the vehicle sends it."""
-        kind = MessageKind.VEHICLE_SPEED
-        return self._encode(
-            kind,
-            {
-                "SPEED": self._dbc_value(kind, "SPEED", speed, "speed"),
-                "SPEED_VALID": 1 if valid else 0,
-                "COUNTER": _counter_value(counter),
-            },
+        return self._encode_one_value(
+            MessageKind.VEHICLE_SPEED, ("SPEED", speed, "speed"), "SPEED_VALID", valid, counter
         )
 
     def encode_ecu_status(
