@@ -92,18 +92,28 @@ def geodetic_to_enu(
     return float(east), float(north), float(up)
 
 
-def geodetic_to_enu_array(
-    lat: ArrayLike, lon: ArrayLike, height: ArrayLike, datum: Datum
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Vectorised :func:`geodetic_to_enu`; inputs broadcast together, outputs are float arrays."""
+_Arrays = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
+
+
+def _float_arrays(what: str, a: ArrayLike, b: ArrayLike, c: ArrayLike) -> _Arrays:
+    """Three coordinate arrays as float64 arrays of one (broadcast) shape; ``what`` names
+    them in the error. Used for the inputs and the outputs of the vectorised transforms."""
     try:
-        lat_a, lon_a, h_a = np.broadcast_arrays(
-            np.asarray(lat, dtype=np.float64),
-            np.asarray(lon, dtype=np.float64),
-            np.asarray(height, dtype=np.float64),
+        x, y, z = np.broadcast_arrays(
+            np.asarray(a, dtype=np.float64),
+            np.asarray(b, dtype=np.float64),
+            np.asarray(c, dtype=np.float64),
         )
     except (TypeError, ValueError) as err:
-        raise PathError(f"geodetic arrays must be numeric and broadcastable: {err}") from err
+        raise PathError(f"{what} arrays must be numeric and broadcastable: {err}") from err
+    return x, y, z
+
+
+def geodetic_to_enu_array(
+    lat: ArrayLike, lon: ArrayLike, height: ArrayLike, datum: Datum
+) -> _Arrays:
+    """Vectorised :func:`geodetic_to_enu`; inputs broadcast together, outputs are float arrays."""
+    lat_a, lon_a, h_a = _float_arrays("geodetic", lat, lon, height)
     bad = ~((np.abs(lat_a) <= 90.0) & (np.abs(lon_a) <= 180.0) & (np.abs(h_a) <= _MAX_ABS_HEIGHT))
     if bad.any():
         i = int(np.flatnonzero(bad.ravel())[0])
@@ -119,35 +129,20 @@ def geodetic_to_enu_array(
         datum.latitude_deg,
         datum.longitude_deg,
     )
-    return (
-        np.asarray(east, dtype=np.float64),
-        np.asarray(north, dtype=np.float64),
-        np.asarray(up, dtype=np.float64),
-    )
+    return _float_arrays("ENU", east, north, up)
 
 
 def enu_to_geodetic_array(
     east: ArrayLike, north: ArrayLike, up: ArrayLike, datum: Datum
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+) -> _Arrays:
     """Vectorised :func:`enu_to_geodetic`: (lat_deg, lon_deg, height_m) arrays."""
-    try:
-        e, n, u = np.broadcast_arrays(
-            np.asarray(east, dtype=np.float64),
-            np.asarray(north, dtype=np.float64),
-            np.asarray(up, dtype=np.float64),
-        )
-    except (TypeError, ValueError) as err:
-        raise PathError(f"ENU arrays must be numeric and broadcastable: {err}") from err
+    e, n, u = _float_arrays("ENU", east, north, up)
     if not (np.isfinite(e).all() and np.isfinite(n).all() and np.isfinite(u).all()):
         raise PathError("ENU coordinates must be finite")
     lat, lon, height = pymap3d.enu2geodetic(
         e, n, u, datum.latitude_deg, datum.longitude_deg, datum.height_m
     )
-    return (
-        np.asarray(lat, dtype=np.float64),
-        np.asarray(lon, dtype=np.float64),
-        np.asarray(height, dtype=np.float64),
-    )
+    return _float_arrays("geodetic", lat, lon, height)
 
 
 def enu_to_geodetic(
