@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import BacksteppingGains, ClassicalGains, ControlGeometry, Gains
-from implementd.core.ranges import Range
+from implementd.core.ranges import Range, require_within
 from implementd.errors import ConfigError
 from implementd.formats.config import ControlConfig, parse_config
 from implementd.formats.presets import load_preset
@@ -187,3 +187,23 @@ def test_wheelbase_and_rate_bounds_in_config_and_scenarios(tmp_path: Path) -> No
                 f'kind = "straight"\nlength = 50.0\n[{table}]\n{key} = {value!r}\n'
             )
             assert _accepts(load_scenario, scenario) is accepted, (key, value)
+
+
+def test_require_within_accepts_the_closed_interval_and_names_the_key() -> None:
+    require_within("a.b", 0.0, 0.0, 1.0)
+    require_within("a.b", 1.0, 0.0, 1.0)
+    with pytest.raises(ConfigError, match=r"a\.b.*must be within \[0, 1\], got 1\.5"):
+        require_within("a.b", 1.5, 0.0, 1.0)
+    with pytest.raises(ConfigError, match=r"must be within \[0, 1\] \(SI\), got nan"):
+        require_within("a.b", math.nan, 0.0, 1.0, unit="SI")
+
+
+@given(st.floats(allow_nan=True, allow_infinity=True))
+def test_require_within_agrees_with_a_closed_range(value: float) -> None:
+    inside = value in Range(-2.0, 3.0)
+    try:
+        require_within("k", value, -2.0, 3.0)
+    except ConfigError:
+        assert not inside
+    else:
+        assert inside

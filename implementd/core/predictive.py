@@ -116,6 +116,7 @@ from implementd.core.laws import (
     finish,
     refuse,
 )
+from implementd.core.ranges import require_within
 from implementd.errors import ConfigError
 
 __all__ = [
@@ -138,11 +139,6 @@ class Profile(StrEnum):
     CRITICAL = "critical"  # rho = (1 + x/D) e^{-x/D}
 
 
-def _range(key: str, value: float, low: float, high: float) -> None:
-    if not (math.isfinite(value) and low <= value <= high):
-        raise ConfigError(key, f"must be within [{low:g}, {high:g}], got {value!r}")
-
-
 @dataclass(frozen=True, slots=True)
 class PredictiveGains:
     """Settings of the predictive law (SI units; distances in metres of O's travel)."""
@@ -160,19 +156,19 @@ class PredictiveGains:
     min_decay: float = 0.02  # damping margin: slowest mode must decay at least this per m
 
     def __post_init__(self) -> None:
-        _range("predictive.horizon", self.horizon, 0.5, 50.0)
-        _range("predictive.preview", self.preview, 0.0, 100.0)
-        _range("predictive.convergence", self.convergence, 0.2, 50.0)
+        require_within("predictive.horizon", self.horizon, 0.5, 50.0)
+        require_within("predictive.preview", self.preview, 0.0, 100.0)
+        require_within("predictive.convergence", self.convergence, 0.2, 50.0)
         if not isinstance(self.points, int) or not 1 <= self.points <= 100:
             raise ConfigError(
                 "predictive.points", f"must be an integer in [1, 100], got {self.points!r}"
             )
-        _range("predictive.preview_step", self.preview_step, 0.01, 2.0)
-        _range("predictive.lag", self.lag, 0.0, 5.0)
-        _range("predictive.dead_time", self.dead_time, 0.0, 2.0)
-        _range("predictive.rate_limit", self.rate_limit, 1e-3, 100.0)
-        _range("predictive.max_speed", self.max_speed, 0.1, 20.0)
-        _range("predictive.min_decay", self.min_decay, 0.0, 1.0)
+        require_within("predictive.preview_step", self.preview_step, 0.01, 2.0)
+        require_within("predictive.lag", self.lag, 0.0, 5.0)
+        require_within("predictive.dead_time", self.dead_time, 0.0, 2.0)
+        require_within("predictive.rate_limit", self.rate_limit, 1e-3, 100.0)
+        require_within("predictive.max_speed", self.max_speed, 0.1, 20.0)
+        require_within("predictive.min_decay", self.min_decay, 0.0, 1.0)
         Profile(self.profile)
 
 

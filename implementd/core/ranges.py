@@ -13,6 +13,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from implementd.errors import ConfigError
+
 
 @dataclass(frozen=True, slots=True)
 class Range:
@@ -40,3 +42,11 @@ class Range:
         bracket = "(" if self.low_open else "["
         text = f"{bracket}{self.low:g}, {self.high:g}]"
         return f"{text} {self.unit}" if self.unit else text
+
+
+def require_within(key: str, value: float, low: float, high: float, *, unit: str = "") -> None:
+    """Refuse (ConfigError naming ``key``) a ``value`` that is not finite in ``[low, high]``;
+    ``unit`` is printed after the interval (``(SI)``)."""
+    if not (math.isfinite(value) and low <= value <= high):
+        note = f" ({unit})" if unit else ""
+        raise ConfigError(key, f"must be within [{low:g}, {high:g}]{note}, got {value!r}")

@@ -78,7 +78,7 @@ from enum import StrEnum
 from implementd.core.angles import wrap_angle
 from implementd.core.estimation import Pose2D
 from implementd.core.laws import theoretical_settling_distance
-from implementd.errors import ConfigError
+from implementd.core.ranges import require_within
 
 __all__ = [
     "ObserverState",
@@ -87,11 +87,6 @@ __all__ = [
     "SlidingObserver",
     "SlidingObserverConfig",
 ]
-
-
-def _check(key: str, value: float, low: float, high: float) -> None:
-    if not (math.isfinite(value) and low <= value <= high):
-        raise ConfigError(key, f"must be within [{low:g}, {high:g}], got {value!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,23 +106,23 @@ class SlidingObserverConfig:
     convergence_distance: float | None = None  # m; None: 5 % settling of the slower pair
 
     def __post_init__(self) -> None:
-        _check("vehicle.wheelbase", self.wheelbase, 0.1, 20.0)
-        _check("sliding.lateral_bandwidth", self.lateral_bandwidth, 0.05, 5.0)
-        _check("sliding.heading_bandwidth", self.heading_bandwidth, 0.05, 10.0)
-        _check("sliding.damping", self.damping, 0.3, 2.0)
-        _check("sliding.longitudinal_gain", self.longitudinal_gain, 0.0, 1.0)
-        _check("sliding.max_beta_deg", self.max_beta, math.radians(0.5), math.radians(30.0))
-        _check("sliding.max_position_innovation", self.max_position_innovation, 0.01, 10.0)
-        _check(
+        require_within("vehicle.wheelbase", self.wheelbase, 0.1, 20.0)
+        require_within("sliding.lateral_bandwidth", self.lateral_bandwidth, 0.05, 5.0)
+        require_within("sliding.heading_bandwidth", self.heading_bandwidth, 0.05, 10.0)
+        require_within("sliding.damping", self.damping, 0.3, 2.0)
+        require_within("sliding.longitudinal_gain", self.longitudinal_gain, 0.0, 1.0)
+        require_within("sliding.max_beta_deg", self.max_beta, math.radians(0.5), math.radians(30.0))
+        require_within("sliding.max_position_innovation", self.max_position_innovation, 0.01, 10.0)
+        require_within(
             "sliding.max_heading_innovation_deg",
             self.max_heading_innovation,
             math.radians(0.1),
             math.radians(90.0),
         )
-        _check("sliding.min_speed", self.min_speed, 0.01, 5.0)
-        _check("sliding.max_gap", self.max_gap, 0.01, 10.0)
+        require_within("sliding.min_speed", self.min_speed, 0.01, 5.0)
+        require_within("sliding.max_gap", self.max_gap, 0.01, 10.0)
         if self.convergence_distance is not None:
-            _check("sliding.convergence_distance", self.convergence_distance, 0.0, 1000.0)
+            require_within("sliding.convergence_distance", self.convergence_distance, 0.0, 1000.0)
 
     @property
     def gains(self) -> tuple[float, float, float, float]:

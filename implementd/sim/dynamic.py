@@ -74,14 +74,9 @@ from typing import Final
 from implementd.core.angles import wrap_angle
 from implementd.core.estimation import Pose2D, antenna_from_rear_axle
 from implementd.errors import ConfigError
-from implementd.sim.vehicle import GnssSample, SimulatedVehicle
+from implementd.sim.vehicle import GnssSample, SimulatedVehicle, check_si
 
 GRAVITY: Final = 9.81
-
-
-def _check(key: str, value: float, low: float, high: float) -> None:
-    if not (math.isfinite(value) and low <= value <= high):
-        raise ConfigError(key, f"must be within [{low:g}, {high:g}] (SI), got {value!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,9 +89,9 @@ class Grip:
     rear_stiffness: float
 
     def __post_init__(self) -> None:
-        _check(f"grip.{self.name}.friction", self.friction, 0.02, 2.0)
-        _check(f"grip.{self.name}.front_stiffness", self.front_stiffness, 100.0, 1e6)
-        _check(f"grip.{self.name}.rear_stiffness", self.rear_stiffness, 100.0, 1e6)
+        check_si(f"grip.{self.name}.friction", self.friction, 0.02, 2.0)
+        check_si(f"grip.{self.name}.front_stiffness", self.front_stiffness, 100.0, 1e6)
+        check_si(f"grip.{self.name}.rear_stiffness", self.rear_stiffness, 100.0, 1e6)
 
 
 # Built-in grips for the default 750 kg robot (F_z = 3679 N per axle on flat ground).
@@ -135,13 +130,13 @@ class DynamicParameters:
     min_dynamic_speed: float = 0.1  # below this v_x (m/s) the vehicle moves kinematically
 
     def __post_init__(self) -> None:
-        _check("vehicle.mass", self.mass, 10.0, 1e5)
-        _check("vehicle.cg_to_rear", self.cg_to_rear, 0.0, 20.0)
-        _check("vehicle.yaw_inertia", self.yaw_inertia, 1.0, 1e7)
-        _check("vehicle.implement_side_force", self.implement_side_force, -1e5, 1e5)
-        _check("vehicle.implement_side_drag", self.implement_side_drag, 0.0, 1e6)
-        _check("vehicle.implement_draft", self.implement_draft, -1e5, 1e5)
-        _check("vehicle.min_dynamic_speed", self.min_dynamic_speed, 0.01, 2.0)
+        check_si("vehicle.mass", self.mass, 10.0, 1e5)
+        check_si("vehicle.cg_to_rear", self.cg_to_rear, 0.0, 20.0)
+        check_si("vehicle.yaw_inertia", self.yaw_inertia, 1.0, 1e7)
+        check_si("vehicle.implement_side_force", self.implement_side_force, -1e5, 1e5)
+        check_si("vehicle.implement_side_drag", self.implement_side_drag, 0.0, 1e6)
+        check_si("vehicle.implement_draft", self.implement_draft, -1e5, 1e5)
+        check_si("vehicle.min_dynamic_speed", self.min_dynamic_speed, 0.01, 2.0)
 
 
 @dataclass(frozen=True, slots=True)

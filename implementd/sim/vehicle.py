@@ -33,7 +33,7 @@ import numpy as np
 
 from implementd.core.angles import wrap_angle
 from implementd.core.estimation import LeverArm, Pose2D, antenna_from_rear_axle, propagate
-from implementd.errors import ConfigError
+from implementd.core.ranges import require_within
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,12 +48,12 @@ class VehicleModel:
     side_slip: float = 0.0
 
     def __post_init__(self) -> None:
-        _check("vehicle.wheelbase", self.wheelbase, 0.2, 20.0)
-        _check("vehicle.max_steering_deg", self.max_steering_angle, 1e-3, math.radians(80.0))
-        _check("vehicle.max_steering_rate_deg_s", self.max_steering_rate, 1e-3, 100.0)
-        _check("vehicle.steering_time_constant", self.steering_time_constant, 0.0, 5.0)
-        _check("vehicle.steering_dead_time", self.steering_dead_time, 0.0, 2.0)
-        _check("vehicle.side_slip_deg", self.side_slip, -math.radians(30.0), math.radians(30.0))
+        check_si("vehicle.wheelbase", self.wheelbase, 0.2, 20.0)
+        check_si("vehicle.max_steering_deg", self.max_steering_angle, 1e-3, math.radians(80.0))
+        check_si("vehicle.max_steering_rate_deg_s", self.max_steering_rate, 1e-3, 100.0)
+        check_si("vehicle.steering_time_constant", self.steering_time_constant, 0.0, 5.0)
+        check_si("vehicle.steering_dead_time", self.steering_dead_time, 0.0, 2.0)
+        check_si("vehicle.side_slip_deg", self.side_slip, -math.radians(30.0), math.radians(30.0))
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,16 +69,16 @@ class SensorModel:
     seed: int = 1
 
     def __post_init__(self) -> None:
-        _check("sensors.gnss_rate", self.gnss_rate, 0.5, 100.0)
-        _check("sensors.position_noise", self.position_noise, 0.0, 10.0)
-        _check("sensors.heading_noise_deg", self.heading_noise, 0.0, math.radians(45.0))
-        _check("sensors.encoder_noise_deg", self.encoder_noise, 0.0, math.radians(10.0))
-        _check("sensors.speed_noise", self.speed_noise, 0.0, 5.0)
+        check_si("sensors.gnss_rate", self.gnss_rate, 0.5, 100.0)
+        check_si("sensors.position_noise", self.position_noise, 0.0, 10.0)
+        check_si("sensors.heading_noise_deg", self.heading_noise, 0.0, math.radians(45.0))
+        check_si("sensors.encoder_noise_deg", self.encoder_noise, 0.0, math.radians(10.0))
+        check_si("sensors.speed_noise", self.speed_noise, 0.0, 5.0)
 
 
-def _check(key: str, value: float, low: float, high: float) -> None:
-    if not (math.isfinite(value) and low <= value <= high):
-        raise ConfigError(key, f"must be within [{low:g}, {high:g}] (SI), got {value!r}")
+def check_si(key: str, value: float, low: float, high: float) -> None:
+    """A simulator setting, in SI units, within ``[low, high]``."""
+    require_within(key, value, low, high, unit="SI")
 
 
 @dataclass(frozen=True, slots=True)
