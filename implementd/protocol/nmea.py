@@ -559,6 +559,15 @@ def _signed_heading(text: str) -> float:
     return 0.0 if value >= 360.0 else value + 0.0
 
 
+def _attitude_mode(value: str, what: str, none: str) -> str:
+    """A one-digit 0..4 attitude quality/mode field; 0 (no attitude: ``none``) is refused."""
+    if len(value) != 1 or value not in "01234":
+        raise _FieldError(RejectReason.BAD_FIELD, f"{what} {value!r} is not 0..4")
+    if value == "0":
+        raise _FieldError(RejectReason.INVALID_HEADING_MODE, f"{what} 0 ({none})")
+    return value
+
+
 _AVR_NFIELDS: Final = 12  # AVR, time, yaw, "Yaw", tilt, "Tilt", roll, "Roll", range, q, pdop, sats
 
 
@@ -572,11 +581,7 @@ def _decode_avr(f: list[str], received_at: float) -> HeadingReading:
         if label != "Yaw" and bool(f[index]) != bool(f[index - 1]):
             raise _FieldError(RejectReason.BAD_FIELD, f"AVR {label} value and label disagree")
     _utc_seconds(f[1])
-    quality = f[9]
-    if len(quality) != 1 or quality not in "01234":
-        raise _FieldError(RejectReason.BAD_FIELD, f"AVR quality {quality!r} is not 0..4")
-    if quality == "0":
-        raise _FieldError(RejectReason.INVALID_HEADING_MODE, "AVR quality 0 (no vector)")
+    quality = _attitude_mode(f[9], "AVR quality", "no vector")
     if quality != "3":
         raise _FieldError(RejectReason.HEADING_NOT_FIXED, f"AVR quality {quality}, not RTK fixed")
     heading = _signed_heading(f[2])
@@ -600,11 +605,7 @@ def _decode_hrp(f: list[str], received_at: float) -> HeadingReading:
     if len(f) not in (12, 13):
         raise _FieldError(RejectReason.MALFORMED, f"PSSN,HRP has {len(f) - 1} fields, not 11/12")
     _utc_seconds(f[1])
-    mode = f[10]
-    if len(mode) != 1 or mode not in "01234":
-        raise _FieldError(RejectReason.BAD_FIELD, f"HRP attitude mode {mode!r} is not 0..4")
-    if mode == "0":
-        raise _FieldError(RejectReason.INVALID_HEADING_MODE, "HRP attitude mode 0 (none)")
+    mode = _attitude_mode(f[10], "HRP attitude mode", "none")
     if mode in "13":
         raise _FieldError(RejectReason.HEADING_NOT_FIXED, f"HRP mode {mode}: float ambiguities")
     heading = _heading(f[3])
@@ -837,15 +838,22 @@ class NmeaReceiver:
             return
         self._counts["lines"] += 1
         if isinstance(result, Ignored):
-            key = f"ignored.{result.sentence_type}"
-            if key not in self._counts:
-                ignored = sum(1 for k in self._counts if k.startswith("ignored."))
-                if ignored >= _MAX_IGNORED_KEYS:
-                    key = "ignored.OTHER"
-            self._counts[key] = self._counts.get(key, 0) + 1
+            count_ignored(self._counts, result.sentence_type)
             return
         self._counts[f"accepted.{result.source}"] += 1
         events.append(result)
+
+
+def count_ignored(counts: dict[str, int], name: str) -> None:
+    """Count a well-formed message nobody reads as ``ignored.<name>``; past
+    ``_MAX_IGNORED_KEYS`` distinct names, as ``ignored.OTHER`` (the stats stay bounded against
+    checksum-valid noise). Shared by the NMEA receiver and the UBX decoder."""
+    key = f"ignored.{name}"
+    if key not in counts:
+        ignored = sum(1 for k in counts if k.startswith("ignored."))
+        if ignored >= _MAX_IGNORED_KEYS:
+            key = "ignored.OTHER"
+    counts[key] = counts.get(key, 0) + 1
 
 
 # --------------------------------------------------------------------------------------------

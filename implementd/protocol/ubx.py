@@ -97,6 +97,7 @@ from implementd.protocol.nmea import (
     HeadingReading,
     NmeaEvent,
     SpeedReading,
+    count_ignored,
 )
 
 __all__ = [
@@ -118,7 +119,6 @@ DEFAULT_MAX_PAYLOAD: Final = 4096
 """Longest payload framed: NAV-SIG with 120 signals is 1928 bytes, NAV-SAT with 100 is 1208."""
 _MIN_MAX_PAYLOAD: Final = 92  # must hold a NAV-PVT
 _MAX_MAX_PAYLOAD: Final = 65535
-_MAX_IGNORED_KEYS: Final = 64
 
 NAV: Final = 0x01
 NAV_PVT: Final = 0x07
@@ -537,12 +537,7 @@ class UbxDecoder:
             elif frame.msg_class == NAV and frame.msg_id == NAV_RELPOSNED:
                 events = self._nav_relposned(frame.payload, received_at)
             else:
-                key = f"ignored.{name}"
-                if key not in self._counts:
-                    ignored = sum(1 for k in self._counts if k.startswith("ignored."))
-                    if ignored >= _MAX_IGNORED_KEYS:
-                        key = "ignored.OTHER"
-                self._counts[key] = self._counts.get(key, 0) + 1
+                count_ignored(self._counts, name)
                 return []
         except _RejectError as err:
             self._counts[f"rejected.{err.reason.value}"] += 1
