@@ -301,12 +301,7 @@ class SdNotifier:
 
     def ready(self, status: str | None = None) -> bool:
         """``READY=1`` (with ``STATUS=`` in the same datagram when given)."""
-        if status is None:
-            return self.notify("READY=1")
-        sent = self.notify("READY=1", f"STATUS={status}")
-        if sent:
-            self._last_status = _clean_value(status)
-        return sent
+        return self._state("READY=1", status)
 
     def status(self, text: str) -> bool:
         """``STATUS=text``; a text equal to the last one sent is not sent again (False)."""
@@ -322,9 +317,14 @@ class SdNotifier:
 
     def stopping(self, status: str | None = None) -> bool:
         """``STOPPING=1`` (with ``STATUS=`` when given)."""
+        return self._state("STOPPING=1", status)
+
+    def _state(self, assignment: str, status: str | None) -> bool:
+        """A state change, with ``STATUS=`` in the same datagram when given (remembered as the
+        last status once sent)."""
         if status is None:
-            return self.notify("STOPPING=1")
-        sent = self.notify("STOPPING=1", f"STATUS={status}")
+            return self.notify(assignment)
+        sent = self.notify(assignment, f"STATUS={status}")
         if sent:
             self._last_status = _clean_value(status)
         return sent
