@@ -251,32 +251,10 @@ class DynamicVehicle(SimulatedVehicle):
 
     # -- plant -----------------------------------------------------------------------------
 
-    def step(self, duration: float, speed: float) -> None:
-        """Advance by ``duration`` s at longitudinal speed ``speed`` (eqs. D1-D5)."""
-        remaining = duration
-        state = self.state
-        state.speed = speed
-        while remaining > 1e-12:
-            h = min(self.physics_step, remaining)
-            self._actuate(h)
-            self._integrate(h, speed)
-            state.time += h
-            remaining -= h
-
-    def _actuate(self, h: float) -> None:
-        model = self.model
-        state = self.state
-        while self._requests and self._requests[0][0] <= state.time + 1e-12:
-            self._active_request = self._requests.popleft()[1]
-        target = max(-model.max_steering_angle, min(model.max_steering_angle, self._active_request))
-        if model.steering_time_constant > 0.0:
-            rate = (target - state.steering_angle) / model.steering_time_constant
-        else:
-            rate = (target - state.steering_angle) / h
-        rate = max(-model.max_steering_rate, min(model.max_steering_rate, rate))
-        state.steering_angle += rate * h
+    # step() and the actuator are SimulatedVehicle's; only the integration differs.
 
     def _integrate(self, h: float, vx: float) -> None:
+        """Eqs. D1-D5 over ``h`` s at longitudinal speed ``vx``."""
         p = self.params
         state = self.state
         b = p.cg_to_rear

@@ -122,34 +122,43 @@ class SimulatedVehicle:
 
     def step(self, duration: float, speed: float) -> None:
         """Advance the plant by ``duration`` seconds at the commanded forward ``speed``."""
-        model = self.model
         remaining = duration
         state = self.state
         state.speed = speed
         while remaining > 1e-12:
             h = min(self.physics_step, remaining)
-            while self._requests and self._requests[0][0] <= state.time + 1e-12:
-                self._active_request = self._requests.popleft()[1]
-            target = max(
-                -model.max_steering_angle, min(model.max_steering_angle, self._active_request)
-            )
-            if model.steering_time_constant > 0.0:
-                rate = (target - state.steering_angle) / model.steering_time_constant
-            else:
-                rate = (target - state.steering_angle) / h
-            rate = max(-model.max_steering_rate, min(model.max_steering_rate, rate))
-            state.steering_angle += rate * h
-            slip = model.side_slip
-            moved = propagate(
-                Pose2D(state.pose.x, state.pose.y, state.pose.yaw + slip),
-                speed,
-                state.steering_angle,
-                model.wheelbase,
-                h,
-            )
-            state.pose = Pose2D(moved.x, moved.y, wrap_angle(moved.yaw - slip))
+            self._actuate(h)
+            self._integrate(h, speed)
             state.time += h
             remaining -= h
+
+    def _actuate(self, h: float) -> None:
+        """The steering actuator over ``h`` s: dead time (the request queue), saturation,
+        first-order lag and rate limit."""
+        model = self.model
+        state = self.state
+        while self._requests and self._requests[0][0] <= state.time + 1e-12:
+            self._active_request = self._requests.popleft()[1]
+        target = max(-model.max_steering_angle, min(model.max_steering_angle, self._active_request))
+        if model.steering_time_constant > 0.0:
+            rate = (target - state.steering_angle) / model.steering_time_constant
+        else:
+            rate = (target - state.steering_angle) / h
+        rate = max(-model.max_steering_rate, min(model.max_steering_rate, rate))
+        state.steering_angle += rate * h
+
+    def _integrate(self, h: float, speed: float) -> None:
+        """The kinematic bicycle over ``h`` s, with the model's constant side slip."""
+        state = self.state
+        slip = self.model.side_slip
+        moved = propagate(
+            Pose2D(state.pose.x, state.pose.y, state.pose.yaw + slip),
+            speed,
+            state.steering_angle,
+            self.model.wheelbase,
+            h,
+        )
+        state.pose = Pose2D(moved.x, moved.y, wrap_angle(moved.yaw - slip))
 
     def measure_gnss(self) -> GnssSample:
         east, north = antenna_from_rear_axle(self.state.pose, self.sensors.antenna)
