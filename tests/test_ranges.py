@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import BacksteppingGains, ClassicalGains, ControlGeometry, Gains
-from implementd.core.ranges import Range, require_within
+from implementd.core.ranges import Range, positive_seconds, require_within
 from implementd.errors import ConfigError
 from implementd.formats.config import ControlConfig, parse_config
 from implementd.formats.presets import load_preset
@@ -207,3 +207,18 @@ def test_require_within_agrees_with_a_closed_range(value: float) -> None:
         assert not inside
     else:
         assert inside
+
+
+def test_positive_seconds_takes_finite_positive_numbers_only() -> None:
+    assert positive_seconds("can.reopen_max", 2) == 2.0
+    assert isinstance(positive_seconds("k", 2), float)
+    for bad, reason in (
+        (True, "a number of seconds"),
+        ("1", "a number of seconds"),
+        (0.0, "> 0"),
+        (-1.0, "> 0"),
+        (math.inf, "> 0"),
+        (math.nan, "> 0"),
+    ):
+        with pytest.raises(ConfigError, match=r"can\.reopen_max.*" + reason):
+            positive_seconds("can.reopen_max", bad)

@@ -44,6 +44,16 @@ class Range:
         return f"{text} {self.unit}" if self.unit else text
 
 
+def positive_seconds(key: str, value: object) -> float:
+    """A duration setting: a real number of seconds, finite and > 0 (ConfigError naming
+    ``key`` otherwise)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(key, f"must be a number of seconds, got {value!r}")
+    if not math.isfinite(value) or value <= 0.0:
+        raise ConfigError(key, f"must be finite and > 0, got {value!r}")
+    return float(value)
+
+
 def require_within(key: str, value: float, low: float, high: float, *, unit: str = "") -> None:
     """Refuse (ConfigError naming ``key``) a ``value`` that is not finite in ``[low, high]``;
     ``unit`` is printed after the interval (``(SI)``)."""

@@ -90,6 +90,7 @@ import structlog
 from can.typechecking import CanFilter
 from structlog.typing import FilteringBoundLogger
 
+from implementd.core.ranges import positive_seconds
 from implementd.errors import ConfigError
 
 __all__ = ["LOG_SUMMARY_INTERVAL", "CanLink", "CanLinkStats", "CanSettings"]
@@ -103,11 +104,7 @@ _MAX_BITRATE: Final = 1_000_000  # classic CAN
 
 
 def _seconds(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{_KEY}.{name}", f"must be a number of seconds, got {value!r}")
-    if not math.isfinite(value) or value <= 0.0:
-        raise ConfigError(f"{_KEY}.{name}", f"must be finite and > 0, got {value!r}")
-    return float(value)
+    return positive_seconds(f"{_KEY}.{name}", value)
 
 
 @dataclass(frozen=True, slots=True)

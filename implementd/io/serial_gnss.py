@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import os
 import threading
 import time
@@ -64,6 +63,7 @@ import serial
 import structlog
 from structlog.typing import FilteringBoundLogger
 
+from implementd.core.ranges import positive_seconds
 from implementd.errors import ConfigError
 
 __all__ = ["GnssSerialSource", "GnssSerialStats", "SerialSettings"]
@@ -73,11 +73,7 @@ _MAX_CHUNK = 1 << 20
 
 
 def _positive_seconds(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{_KEY}.{name}", f"must be a number of seconds, got {value!r}")
-    if not math.isfinite(value) or value <= 0.0:
-        raise ConfigError(f"{_KEY}.{name}", f"must be finite and > 0, got {value!r}")
-    return float(value)
+    return positive_seconds(f"{_KEY}.{name}", value)
 
 
 @dataclass(frozen=True, slots=True)
