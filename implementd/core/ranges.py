@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TypeGuard
 
 from implementd.errors import ConfigError
 
@@ -30,7 +31,7 @@ class Range:
             raise ValueError(f"a range needs low < high, got [{self.low}, {self.high}]")
 
     def __contains__(self, value: object) -> bool:
-        if isinstance(value, bool) or not isinstance(value, int | float):
+        if not is_real(value):
             return False
         if not math.isfinite(value):
             return False
@@ -44,10 +45,15 @@ class Range:
         return f"{text} {self.unit}" if self.unit else text
 
 
+def is_real(value: object) -> TypeGuard[float]:
+    """An int or a float, not a bool (JSON and TOML numbers; ``True`` is not 1 here)."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
 def positive_seconds(key: str, value: object) -> float:
     """A duration setting: a real number of seconds, finite and > 0 (ConfigError naming
     ``key`` otherwise)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
+    if not is_real(value):
         raise ConfigError(key, f"must be a number of seconds, got {value!r}")
     if not math.isfinite(value) or value <= 0.0:
         raise ConfigError(key, f"must be finite and > 0, got {value!r}")

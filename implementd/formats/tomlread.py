@@ -12,7 +12,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, TypeGuard, TypeVar
 
-from implementd.core.ranges import Range
+from implementd.core.ranges import Range, is_real
 from implementd.errors import ConfigError
 
 _T = TypeVar("_T")
@@ -130,7 +130,7 @@ class Table:
         ``within`` (a domain type's declared :class:`Range`, unit included) when given."""
         if within is not None:
             low, high, low_open, unit = within.low, within.high, within.low_open, within.unit
-        value, given = self._scalar(name, default, _is_number, f"a number{_unit(unit)}")
+        value, given = self._scalar(name, default, is_real, f"a number{_unit(unit)}")
         if not given:
             return value
         number = float(value)
@@ -165,7 +165,7 @@ class Table:
         if name not in self._data:
             raise self.fail(name, "missing")
         value = self._raw(name)
-        if not isinstance(value, list) or not all(_is_number(item) for item in value):
+        if not isinstance(value, list) or not all(is_real(item) for item in value):
             raise self.fail(name, f"must be an array of numbers{_unit(unit)}")
         if length is not None and len(value) != length:
             raise self.fail(name, f"must have {length} numbers, got {len(value)}")
@@ -197,10 +197,6 @@ class Table:
                 unknown[0],
                 "unknown key" + (f" (also: {', '.join(unknown[1:])})" if unknown[1:] else ""),
             )
-
-
-def _is_number(value: object) -> TypeGuard[float]:
-    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _is_integer(value: object) -> TypeGuard[int]:
