@@ -152,6 +152,7 @@ __all__ = [
     "compute_command",
     "desired_deviation",
     "finish",
+    "input_values",
     "line_shift",
     "refuse",
     "theoretical_settling_distance",
@@ -412,19 +413,25 @@ def finish(
     )
 
 
-def _input_fault(dev: Deviation, meas: Measurement, limits: SteeringLimits) -> CannotCommand | None:
-    """The checks every law shares: finiteness of all inputs, then forward speed."""
-    values = (
+def input_values(dev: Deviation, meas: Measurement) -> list[float]:
+    """Every number a law is handed in ``dev`` and ``meas`` (y_T when given): each law refuses
+    (NON_FINITE_INPUT) unless all are finite, used or not."""
+    values = [
         dev.lateral,
         dev.angular,
         dev.curvature,
         dev.curvature_rate,
         meas.speed,
         meas.steering_angle,
-    )
-    if not all(math.isfinite(v) for v in values):
-        return CannotCommand.NON_FINITE_INPUT
-    if dev.tool_lateral is not None and not math.isfinite(dev.tool_lateral):
+    ]
+    if dev.tool_lateral is not None:
+        values.append(dev.tool_lateral)
+    return values
+
+
+def _input_fault(dev: Deviation, meas: Measurement, limits: SteeringLimits) -> CannotCommand | None:
+    """The checks every law shares: finiteness of all inputs, then forward speed."""
+    if not all(math.isfinite(v) for v in input_values(dev, meas)):
         return CannotCommand.NON_FINITE_INPUT
     if not meas.speed >= limits.min_speed:
         return CannotCommand.SPEED_TOO_LOW

@@ -114,6 +114,7 @@ from implementd.core.laws import (
     SteeringCommand,
     SteeringLimits,
     finish,
+    input_values,
     refuse,
 )
 from implementd.core.ranges import require_within
@@ -473,18 +474,8 @@ def _inputs_finite(
 ) -> bool:
     """Every input finite, used or not (laws.py's rule: a non-finite value anywhere means the
     estimator upstream is broken); shared by predictive and mpc."""
-    values = [
-        dev.lateral,
-        dev.angular,
-        dev.curvature,
-        dev.curvature_rate,
-        meas.speed,
-        meas.steering_angle,
-        slip.beta_r,
-        slip.beta_f,
-    ]
-    if dev.tool_lateral is not None:
-        values.append(dev.tool_lateral)
+    values = input_values(dev, meas)
+    values.extend((slip.beta_r, slip.beta_f))
     if preview is not None:
         values.extend((preview.start, preview.step))
         values.extend(preview.curvatures)
