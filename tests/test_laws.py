@@ -6,6 +6,7 @@ numpy, deliberately not sharing code with implementd.core.laws or implementd.cor
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 
@@ -23,6 +24,7 @@ from implementd.core.laws import (
     ControlGeometry,
     Deviation,
     Gains,
+    LawDiagnostics,
     LawName,
     Measurement,
     SteeringCommand,
@@ -31,7 +33,9 @@ from implementd.core.laws import (
     classical,
     compute_command,
     desired_deviation,
+    finish,
     line_shift,
+    refuse,
     theoretical_settling_distance,
 )
 from implementd.errors import ConfigError, ImplementdError
@@ -793,3 +797,36 @@ def test_backstepping_is_linearly_unstable_for_ts_below_minus_one_over_ky() -> N
         LawName.BACKSTEPPING, y_t0 + 0.5, 0.0, 100.0, tool=ImplementGeometry(-5.5, -0.5)
     )
     assert max(abs(v) for v in unstable[-1000:]) > 10.0 * y_t0
+
+
+# ----------------------------------------------------------------------------------------------
+# The shared ends of every law (mpc, predictive and sliding_laws use them too)
+
+
+def test_refuse_drops_every_non_finite_diagnostic_and_keeps_the_rest() -> None:
+    names = [f.name for f in dataclasses.fields(LawDiagnostics)]
+    for bad in (math.inf, -math.inf, math.nan):
+        for name in names:
+            given_ = dict.fromkeys(names, 0.25) | {name: bad}
+            cmd = refuse(LawName.MPC, CannotCommand.NON_FINITE_RESULT, LawDiagnostics(**given_))
+            assert cmd.angle is None
+            assert cmd.unsaturated is None
+            assert not cmd.saturated
+            assert cmd.law is LawName.MPC
+            assert cmd.cannot_command is CannotCommand.NON_FINITE_RESULT
+            kept = {n: getattr(cmd.diagnostics, n) for n in names}
+            assert kept == dict.fromkeys(names, 0.25) | {name: None}
+
+
+def test_finish_saturates_or_refuses_a_non_finite_result() -> None:
+    d = LawDiagnostics(alpha=1.0)
+    cmd = finish(LawName.PREDICTIVE, 0.7, LIMITS, d)
+    assert (cmd.angle, cmd.unsaturated, cmd.saturated) == (0.6, 0.7, True)
+    cmd = finish(LawName.PREDICTIVE, -0.1, LIMITS, d)
+    assert (cmd.angle, cmd.unsaturated, cmd.saturated) == (-0.1, -0.1, False)
+    assert finish(LawName.PREDICTIVE, math.nan, LIMITS, d).cannot_command is (
+        CannotCommand.NON_FINITE_RESULT
+    )
+    refused = finish(LawName.PREDICTIVE, 0.1, LIMITS, LawDiagnostics(gamma=math.inf))
+    assert refused.cannot_command is CannotCommand.NON_FINITE_RESULT
+    assert refused.diagnostics.gamma is None
