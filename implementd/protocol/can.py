@@ -318,6 +318,16 @@ _SPECS: Final[tuple[_MessageSpec, ...]] = (
     ),
 )
 
+# The messages of one physical value, one 0/1 flag and COUNTER (and CHECKSUM), as
+# (value signal, what the value is called in errors, flag signal).
+_ONE_VALUE: Final[Mapping[MessageKind, tuple[str, str, str]]] = MappingProxyType(
+    {
+        MessageKind.STEER_CMD: ("STEER_ANGLE_REQ", "angle", "STEER_ENABLE"),
+        MessageKind.STEER_ANGLE_SENSOR: ("WHEEL_ANGLE", "angle", "WHEEL_ANGLE_VALID"),
+        MessageKind.VEHICLE_SPEED: ("SPEED", "speed", "SPEED_VALID"),
+    }
+)
+
 # --------------------------------------------------------------------------------------------
 # Compiled view of the DBC
 # --------------------------------------------------------------------------------------------
@@ -737,16 +747,10 @@ class CanProtocol:
         return _finite(what, si_value) / self._codecs[kind].signals[signal].si
 
     def _encode_one_value(
-        self,
-        kind: MessageKind,
-        value: tuple[str, float, str],
-        flag_signal: str,
-        flag: bool,
-        counter: RollingCounter | int,
+        self, kind: MessageKind, si_value: float, flag: bool, counter: RollingCounter | int
     ) -> can.Message:
-        """A message of one SI value ``(signal, value, what)``, one 0/1 flag and COUNTER
-        (STEER_CMD, STEER_ANGLE_SENSOR, VEHICLE_SPEED)."""
-        signal, si_value, what = value
+        """A message of one SI value, one 0/1 flag and COUNTER (:data:`_ONE_VALUE`)."""
+        signal, what, flag_signal = _ONE_VALUE[kind]
         return self._encode(
             kind,
             {
@@ -760,13 +764,7 @@ class CanProtocol:
         self, angle_rad: float, enable: bool, counter: RollingCounter | int
     ) -> can.Message:
         """STEER_CMD: front-wheel angle request (rad, > 0 left), enable, counter, CRC."""
-        return self._encode_one_value(
-            MessageKind.STEER_CMD,
-            ("STEER_ANGLE_REQ", angle_rad, "angle"),
-            "STEER_ENABLE",
-            enable,
-            counter,
-        )
+        return self._encode_one_value(MessageKind.STEER_CMD, angle_rad, enable, counter)
 
     def encode_status(
         self,
@@ -802,19 +800,11 @@ class CanProtocol:
         self, angle_rad: float, valid: bool, counter: RollingCounter | int
     ) -> can.Message:
         """STEER_ANGLE_SENSOR, as the vehicle sends it (simulator, tests)."""
-        return self._encode_one_value(
-            MessageKind.STEER_ANGLE_SENSOR,
-            ("WHEEL_ANGLE", angle_rad, "angle"),
-            "WHEEL_ANGLE_VALID",
-            valid,
-            counter,
-        )
+        return self._encode_one_value(MessageKind.STEER_ANGLE_SENSOR, angle_rad, valid, counter)
 
     def encode_speed(self, speed: float, valid: bool, counter: RollingCounter | int) -> can.Message:
         """VEHICLE_SPEED (m/s, > 0 forward), as the vehicle sends it."""
-        return self._encode_one_value(
-            MessageKind.VEHICLE_SPEED, ("SPEED", speed, "speed"), "SPEED_VALID", valid, counter
-        )
+        return self._encode_one_value(MessageKind.VEHICLE_SPEED, speed, valid, counter)
 
     def encode_ecu_status(
         self,
