@@ -59,7 +59,9 @@ from implementd.protocol.isobus import (
     encode_gsc,
     encode_id,
     encode_wbsd,
+    is_due,
     make_frame,
+    next_deadline,
     request_frame,
 )
 
@@ -915,3 +917,34 @@ def test_client_rearms_after_losing_its_address_or_its_controller() -> None:
     out = client.frames(1.7, 0.1, True)
     assert [m.data[2] & 3 for m in out] == [CommandStatus.NOT_INTENDED_TO_STEER]
     assert out[0].arbitration_id & 0xFFFF == 0x1D81  # to the controller's new address
+
+
+# ----------------------------------------------------------------------------------------------
+# Periodic messages
+
+
+def test_next_deadline_keeps_the_cadence_and_skips_missed_slots() -> None:
+    assert next_deadline(None, 1.0, 0.1) == pytest.approx(1.1)
+    assert next_deadline(1.1, 1.1, 0.1) == pytest.approx(1.2)  # sent on time
+    assert next_deadline(1.1, 1.1005, 0.1) == pytest.approx(1.2)  # 0.5 ms late: same slot
+    assert next_deadline(1.1, 1.35, 0.1) == pytest.approx(1.4)  # two slots missed, not bunched
+
+
+def test_is_due_within_a_millisecond_of_the_deadline() -> None:
+    assert is_due(None, 0.0)
+    assert is_due(1.0, 0.9995)
+    assert not is_due(1.0, 0.998)
+
+
+@given(
+    start=st.floats(0.0, 100.0),
+    period=st.floats(0.01, 1.0),
+    late=st.floats(0.0, 5.0),
+)
+def test_next_deadline_is_ahead_of_now_by_at_most_a_period(
+    start: float, period: float, late: float
+) -> None:
+    now = start + late
+    deadline = next_deadline(start, now, period)
+    assert now < deadline <= now + period + 1e-3 + 1e-9
+    assert not is_due(deadline, now)

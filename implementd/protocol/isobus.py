@@ -127,7 +127,9 @@ __all__ = [
     "encode_gsc",
     "encode_id",
     "encode_wbsd",
+    "is_due",
     "make_frame",
+    "next_deadline",
     "request_frame",
 ]
 
@@ -824,6 +826,27 @@ def decode_wbsd(data: bytes | bytearray) -> WheelSpeed | None:
 
 
 # --------------------------------------------------------------------------------------------
+# Periodic messages (both sides)
+
+_TICK_SLACK: Final = 1e-3  # s: a deadline this close counts as reached (tick jitter)
+
+
+def is_due(deadline: float | None, now: float) -> bool:
+    """A periodic message is due: none sent yet (None) or its deadline reached (within 1 ms)."""
+    return deadline is None or now >= deadline - _TICK_SLACK
+
+
+def next_deadline(deadline: float | None, now: float, period: float) -> float:
+    """The deadline after a send at ``now``: whole periods on from the last one (the cadence
+    is kept, missed slots are skipped), or ``now + period`` when ``deadline`` is None."""
+    if deadline is None:
+        return now + period
+    while deadline <= now + _TICK_SLACK:
+        deadline += period
+    return deadline
+
+
+# --------------------------------------------------------------------------------------------
 # The guidance system's side (the daemon)
 # --------------------------------------------------------------------------------------------
 
@@ -1076,8 +1099,7 @@ class GuidanceClient:
             self._armed = True
         intended = enabled and partner is not None and self._armed
         withdrawn = self._intended and not intended
-        due = self._next_gsc is None or now >= self._next_gsc - 1e-3 or withdrawn
-        if not due:
+        if not (withdrawn or is_due(self._next_gsc, now)):
             return out
         status = (
             CommandStatus.INTENDED_TO_STEER if intended else CommandStatus.NOT_INTENDED_TO_STEER
@@ -1097,9 +1119,6 @@ class GuidanceClient:
         )
         self.sent["gsc_intended" if intended else "gsc_not_intended"] += 1
         self._intended = intended
-        if self._next_gsc is None or withdrawn:
-            self._next_gsc = now + GUIDANCE_PERIOD
-        else:
-            while self._next_gsc <= now + 1e-3:
-                self._next_gsc += GUIDANCE_PERIOD
+        # A withdrawn intent restarts the cadence from now.
+        self._next_gsc = next_deadline(None if withdrawn else self._next_gsc, now, GUIDANCE_PERIOD)
         return out

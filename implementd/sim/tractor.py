@@ -87,7 +87,9 @@ from implementd.protocol.isobus import (
     decode_gsc,
     encode_gms,
     encode_wbsd,
+    is_due,
     make_frame,
+    next_deadline,
 )
 from implementd.sim.peer import (
     SENSOR_MESSAGES,
@@ -378,7 +380,7 @@ class SimulatedTractor:
         if source is None:
             self._next_status = self._next_speed = None
             return out
-        if self._next_status is None or now >= self._next_status - 1e-3:
+        if is_due(self._next_status, now):
             angle = measure_angle() if self.angle_valid else math.nan
             self.last_angle = angle
             try:
@@ -392,8 +394,8 @@ class SimulatedTractor:
                 )
             )
             self.counters["gms"] += 1
-            self._next_status = _advance(self._next_status, now, self.settings.status_period)
-        if self._next_speed is None or now >= self._next_speed - 1e-3:
+            self._next_status = next_deadline(self._next_status, now, self.settings.status_period)
+        if is_due(self._next_speed, now):
             speed = measure_speed()
             self.last_speed = speed
             try:
@@ -407,16 +409,8 @@ class SimulatedTractor:
                     )
                 )
                 self.counters["wbsd"] += 1
-            self._next_speed = _advance(self._next_speed, now, self.settings.speed_period)
+            self._next_speed = next_deadline(self._next_speed, now, self.settings.speed_period)
         return out
-
-
-def _advance(due: float | None, now: float, period: float) -> float:
-    if due is None:
-        return now + period
-    while due <= now + 1e-3:
-        due += period
-    return due
 
 
 # --------------------------------------------------------------------------------------------
