@@ -42,13 +42,14 @@ from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from enum import StrEnum
-from typing import Any, Final
+from typing import Any, Final, TypeGuard, TypeVar
 
 from implementd.core.connection import Connection
 from implementd.core.controller import ControlSettings
 from implementd.core.geometry import ImplementGeometry, tool_lateral_local_circle
 from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
 from implementd.core.path import Path
+from implementd.core.ranges import is_real
 from implementd.core.selection import H5Policy, check_law, h5_policy, tightest
 from implementd.core.stability import settling_distance
 from implementd.core.supervisor import IMPLIED, Fault, Mode, root_faults
@@ -250,6 +251,8 @@ def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 # Request fields
 
+_T = TypeVar("_T")
+
 
 class _Fields:
     """The fields of one request object, read strictly (type, range, no unknown keys)."""
@@ -265,16 +268,21 @@ class _Fields:
         self._seen.add(name)
         return self._data[name]
 
-    def number(
-        self, name: str, *, low: float, high: float, low_open: bool = False, unit: str = ""
-    ) -> float:
+    def _typed(self, name: str, accept: Callable[[object], TypeGuard[_T]], expected: str) -> _T:
+        """The field ``name`` if present and ``expected`` (``accept``), else BAD_REQUEST."""
         if name not in self._data:
             raise _RejectedError(ErrorCode.BAD_REQUEST, f"{name}: missing")
         value = self._get(name)
-        if isinstance(value, bool) or not isinstance(value, int | float):
+        if not accept(value):
             raise _RejectedError(
-                ErrorCode.BAD_REQUEST, f"{name}: must be a number, got {_type_name(value)}"
+                ErrorCode.BAD_REQUEST, f"{name}: must be {expected}, got {_type_name(value)}"
             )
+        return value
+
+    def number(
+        self, name: str, *, low: float, high: float, low_open: bool = False, unit: str = ""
+    ) -> float:
+        value = self._typed(name, is_real, "a number")
         try:
             number = float(value)
         except OverflowError:
@@ -292,13 +300,7 @@ class _Fields:
         return number
 
     def string(self, name: str, *, max_length: int) -> str:
-        if name not in self._data:
-            raise _RejectedError(ErrorCode.BAD_REQUEST, f"{name}: missing")
-        value = self._get(name)
-        if not isinstance(value, str):
-            raise _RejectedError(
-                ErrorCode.BAD_REQUEST, f"{name}: must be a string, got {_type_name(value)}"
-            )
+        value = self._typed(name, _is_str, "a string")
         if len(value) > max_length:
             raise _RejectedError(
                 ErrorCode.BAD_REQUEST, f"{name}: longer than {max_length} characters"
@@ -306,20 +308,21 @@ class _Fields:
         return value
 
     def boolean(self, name: str) -> bool:
-        if name not in self._data:
-            raise _RejectedError(ErrorCode.BAD_REQUEST, f"{name}: missing")
-        value = self._get(name)
-        if not isinstance(value, bool):
-            raise _RejectedError(
-                ErrorCode.BAD_REQUEST, f"{name}: must be true or false, got {_type_name(value)}"
-            )
-        return value
+        return self._typed(name, _is_bool, "true or false")
 
     def finish(self) -> None:
         unknown = sorted(set(self._data) - self._seen)
         if unknown:
             shown = ", ".join(repr(k[:40]) for k in unknown[:5])
             raise _RejectedError(ErrorCode.BAD_REQUEST, f"unknown field(s): {shown}")
+
+
+def _is_str(value: object) -> TypeGuard[str]:
+    return isinstance(value, str)
+
+
+def _is_bool(value: object) -> TypeGuard[bool]:
+    return isinstance(value, bool)
 
 
 def _type_name(value: object) -> str:
