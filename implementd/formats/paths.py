@@ -160,9 +160,19 @@ def parse_path(
         PathFormat.GEOJSON: _load_geojson,
         PathFormat.AB_LINE: _load_ab_toml,
     }
-    return parsers[fmt](
-        text, name, spacing, smoothing_length, datum, bounds if bounds is not None else PathBounds()
-    )
+    bounds = bounds if bounds is not None else PathBounds()
+    return parsers[fmt](text, _Build(name, spacing, smoothing_length, datum, bounds))
+
+
+@dataclass(frozen=True, slots=True)
+class _Build:
+    """What :func:`parse_path`'s caller asks of the path; each format's loader takes it."""
+
+    name: str  # unless the file names the path
+    spacing: float
+    smoothing_length: float
+    datum: Datum | None  # the frame the caller wants (None: the file's)
+    bounds: PathBounds
 
 
 def _parse_datum_values(values: Sequence[object], where: str) -> Datum:
@@ -189,6 +199,19 @@ def _reframe_enu(points: FloatArray, src: Datum, dst: Datum) -> FloatArray:
     lat, lon, h = enu_to_geodetic_array(points[:, 0], points[:, 1], 0.0, src)
     east, north, _ = geodetic_to_enu_array(lat, lon, h, dst)
     return np.column_stack((east, north))
+
+
+def _local_points(
+    points: FloatArray, file_datum: Datum | None, datum: Datum | None
+) -> tuple[FloatArray, Datum | None]:
+    """A file's local (x, y) points in the frame the caller asked for (docs/paths.md,
+    "Datum"): the caller's datum when given (re-expressed from the file's own datum if it has
+    one), else the file's."""
+    if datum is None:
+        return points, file_datum
+    if file_datum is not None:
+        points = _reframe_enu(points, file_datum, datum)
+    return points, datum
 
 
 def _csv_columns(header: list[str], lineno: int) -> tuple[bool, list[tuple[str, int]]]:
@@ -220,14 +243,7 @@ def _csv_columns(header: list[str], lineno: int) -> tuple[bool, list[tuple[str, 
     return geodetic, [(cname, ci) for cname, ci in named if ci is not None]
 
 
-def _load_csv(
-    text: str,
-    name: str,
-    spacing: float,
-    smoothing_length: float,
-    datum: Datum | None,
-    bounds: PathBounds,
-) -> Path:
+def _load_csv(text: str, build: _Build) -> Path:
     # One pass, values straight into a float array: no per-row containers are kept, so a
     # 10^6-line file neither costs a list of 10^6 lists nor triggers full garbage collections
     # (each of which would hold the GIL for a second, stalling the daemon's loop thread).
@@ -262,8 +278,8 @@ def _load_csv(
                 raise PathError(f"line {lineno}: header names 'segment' more than once")
             i_segment = header.index(_SEGMENT_COLUMN) if _SEGMENT_COLUMN in header else None
             continue
-        if rows == bounds.max_points:
-            bounds.check_points(rows + 1, f"line {lineno}")
+        if rows == build.bounds.max_points:
+            build.bounds.check_points(rows + 1, f"line {lineno}")
         if i_segment is not None:
             label = fields[i_segment].strip() if i_segment < len(fields) else ""
             if label != segment or not breaks:
@@ -298,7 +314,7 @@ def _load_csv(
     if rows < 2:
         raise PathError(f"needs at least 2 points, got {rows}")
     table = np.frombuffer(values, dtype=np.float64).reshape(rows, len(cols))
-    bounds.check_length(
+    build.bounds.check_length(
         _great_circle_length(table[:, 0], table[:, 1]) if geodetic else _plane_length(table)
     )
     if geodetic:
@@ -306,24 +322,19 @@ def _load_csv(
             table[:, 0],
             table[:, 1],
             table[:, 2] if len(cols) == 3 else None,
-            datum=datum if datum is not None else file_datum,
-            spacing=spacing,
-            smoothing_length=smoothing_length,
-            name=name,
+            datum=build.datum if build.datum is not None else file_datum,
+            spacing=build.spacing,
+            smoothing_length=build.smoothing_length,
+            name=build.name,
             segment_breaks=breaks,
         )
-    points = table
-    frame = file_datum
-    if datum is not None:
-        if file_datum is not None:
-            points = _reframe_enu(points, file_datum, datum)
-        frame = datum
+    points, frame = _local_points(table, file_datum, build.datum)
     return Path.from_enu(
         points,
         datum=frame,
-        spacing=spacing,
-        smoothing_length=smoothing_length,
-        name=name,
+        spacing=build.spacing,
+        smoothing_length=build.smoothing_length,
+        name=build.name,
         segment_breaks=breaks,
     )
 
@@ -351,14 +362,7 @@ def _positions(coords: object, where: str) -> list[tuple[float, float, float | N
     return out
 
 
-def _load_geojson(
-    text: str,
-    name: str,
-    spacing: float,
-    smoothing_length: float,
-    datum: Datum | None,
-    bounds: PathBounds,
-) -> Path:
+def _load_geojson(text: str, build: _Build) -> Path:
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as err:
@@ -368,6 +372,7 @@ def _load_geojson(
         raise PathError("top level must be a GeoJSON object")
     kind = doc.get("type")
     where = "geometry"
+    name = build.name
     if kind == "FeatureCollection":
         features = doc.get("features")
         if not isinstance(features, list):
@@ -411,14 +416,20 @@ def _load_geojson(
         )
     if len(pos) < 2:
         raise PathError(f"{where}: needs at least 2 positions, got {len(pos)}")
-    bounds.check_points(len(pos), where)
+    build.bounds.check_points(len(pos), where)
     lon = np.array([p[0] for p in pos])
     lat = np.array([p[1] for p in pos])
-    bounds.check_length(_great_circle_length(lat, lon))
+    build.bounds.check_length(_great_circle_length(lat, lon))
     heights = [p[2] for p in pos]
     h = None if any(v is None for v in heights) else np.array(heights, dtype=np.float64)
     return Path.from_geodetic(
-        lat, lon, h, datum=datum, spacing=spacing, smoothing_length=smoothing_length, name=name
+        lat,
+        lon,
+        h,
+        datum=build.datum,
+        spacing=build.spacing,
+        smoothing_length=build.smoothing_length,
+        name=name,
     )
 
 
@@ -434,15 +445,10 @@ def _pair(table: dict[str, Any], key: str) -> tuple[float, ...]:
     return nums
 
 
-def _load_ab_toml(
-    text: str,
-    name: str,
-    spacing: float,
-    smoothing_length: float,
-    datum: Datum | None,
-    bounds: PathBounds,
-) -> Path:
-    del smoothing_length  # a straight line needs none; two points are within any max_points
+def _load_ab_toml(text: str, build: _Build) -> Path:
+    # A straight line needs no smoothing (build.smoothing_length); two points are within any
+    # max_points.
+    bounds = build.bounds
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
@@ -454,7 +460,7 @@ def _load_ab_toml(
     unknown = sorted(set(table) - allowed)
     if unknown:
         raise PathError(f"[ab_line] unknown key(s) {unknown}; allowed: {sorted(allowed)}")
-    name = table.get("name", name)
+    name = table.get("name", build.name)
     if not isinstance(name, str):
         raise PathError("[ab_line] name must be a string")
     file_datum = None
@@ -474,7 +480,7 @@ def _load_ab_toml(
     a = _pair(table, keys[0])
     b = _pair(table, keys[1])
     if geo:
-        geo_frame = datum or file_datum or _parse_datum_values(list(a), "[ab_line] a")
+        geo_frame = build.datum or file_datum or _parse_datum_values(list(a), "[ab_line] a")
         h0 = geo_frame.height_m
         try:
             ax, ay, _ = geodetic_to_enu(a[0], a[1], a[2] if len(a) == 3 else h0, geo_frame)
@@ -492,19 +498,15 @@ def _load_ab_toml(
                 f"[ab_line] a and b are {apart / 1000.0:.1f} km apart on the Earth but "
                 f"{plane / 1000.0:.1f} km on the local plane: too far apart for a field line"
             )
-        return Path.ab_line((ax, ay), (bx, by), datum=geo_frame, spacing=spacing, name=name)
+        return Path.ab_line((ax, ay), (bx, by), datum=geo_frame, spacing=build.spacing, name=name)
     if len(a) != 2 or len(b) != 2:
         raise PathError("[ab_line] a_enu and b_enu must be [x, y]")
-    if file_datum is None and datum is None:
+    if file_datum is None and build.datum is None:
         raise PathError("[ab_line] a_enu/b_enu need a datum (datum = [lat, lon, height])")
     pts = np.array([a, b])
     try:
         bounds.check_length(_plane_length(pts))
     except PathError as err:
         raise PathError(f"[ab_line] a_enu to b_enu: {err}") from err
-    frame: Datum | None = file_datum
-    if datum is not None:
-        if file_datum is not None:
-            pts = _reframe_enu(pts, file_datum, datum)
-        frame = datum
-    return Path.ab_line(pts[0], pts[1], datum=frame, spacing=spacing, name=name)
+    pts, frame = _local_points(pts, file_datum, build.datum)
+    return Path.ab_line(pts[0], pts[1], datum=frame, spacing=build.spacing, name=name)
