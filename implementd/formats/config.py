@@ -231,15 +231,12 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
     isobus = _parse_isobus(root.table("isobus"))
 
     vt = root.table("vehicle")
+    # the DBC's STEER_ANGLE_REQ range is +-40 deg: a larger limit could not be sent
+    wheelbase, max_angle, max_rate = read_steering(vt, max_angle_deg=40.0)
     vehicle = VehicleConfig(
-        wheelbase=vt.number("wheelbase", 1.2, within=ControlGeometry.RANGES["wheelbase"]),
-        max_steering_angle=math.radians(
-            # the DBC's STEER_ANGLE_REQ range is +-40 deg: a larger limit could not be sent
-            vt.number("max_steering_deg", 30.0, low=1.0, high=40.0, unit="deg")
-        ),
-        max_steering_rate=math.radians(
-            vt.number("max_steering_rate_deg_s", 60.0, low=1.0, high=1000.0, unit="deg/s")
-        ),
+        wheelbase=wheelbase,
+        max_steering_angle=max_angle,
+        max_steering_rate=max_rate,
         antenna=LeverArm(
             *(vt.numbers("antenna", length=3, unit="m") if "antenna" in vt else (0.6, 0.0, 1.5))
         ),
@@ -345,6 +342,19 @@ def _law(table: Table) -> LawName:
             "noise-free), not a law the daemon can run",
         )
     return LawName(name)
+
+
+def read_steering(vt: Table, *, max_angle_deg: float) -> tuple[float, float, float]:
+    """``[vehicle]`` keys the daemon's configuration and scenarios share: wheelbase (m),
+    max_steering_deg (at most ``max_angle_deg``) and max_steering_rate_deg_s, returned as
+    (wheelbase, max angle in rad, max rate in rad/s)."""
+    return (
+        vt.number("wheelbase", 1.2, within=ControlGeometry.RANGES["wheelbase"]),
+        math.radians(vt.number("max_steering_deg", 30.0, low=1.0, high=max_angle_deg, unit="deg")),
+        math.radians(
+            vt.number("max_steering_rate_deg_s", 60.0, low=1.0, high=1000.0, unit="deg/s")
+        ),
+    )
 
 
 def _check_law_selectable(control: ControlConfig, implement: ImplementGeometry) -> None:

@@ -33,14 +33,14 @@ import numpy as np
 
 from implementd.core.estimation import LeverArm
 from implementd.core.geometry import ImplementGeometry
-from implementd.core.laws import BacksteppingGains, ClassicalGains, ControlGeometry, Gains, LawName
+from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
 from implementd.core.path import Path
 from implementd.core.selection import Tightest, check_law, h5_policy, tightest
 from implementd.core.sliding import SlidingObserverConfig
 from implementd.core.stability import DEFAULT_MIN_DAMPING
 from implementd.core.supervisor import SupervisorThresholds, fix_qualities_at_least
 from implementd.errors import ConfigError, ScenarioError
-from implementd.formats.config import ControlConfig, parse_sliding
+from implementd.formats.config import ControlConfig, parse_sliding, read_steering
 from implementd.formats.paths import MAX_SEGMENT_NAME
 from implementd.formats.tomlread import Table, load_toml
 from implementd.io.files import load_path
@@ -376,14 +376,11 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
     path_table.finish()
 
     vt = root.table("vehicle")
+    wheelbase, max_angle, max_rate = read_steering(vt, max_angle_deg=80.0)
     vehicle = VehicleModel(
-        wheelbase=vt.number("wheelbase", 1.2, within=ControlGeometry.RANGES["wheelbase"]),
-        max_steering_angle=math.radians(
-            vt.number("max_steering_deg", 30.0, low=1.0, high=80.0, unit="deg")
-        ),
-        max_steering_rate=math.radians(
-            vt.number("max_steering_rate_deg_s", 60.0, low=1.0, high=1000.0, unit="deg/s")
-        ),
+        wheelbase=wheelbase,
+        max_steering_angle=max_angle,
+        max_steering_rate=max_rate,
         steering_time_constant=vt.number(
             "steering_time_constant", 0.1, low=0.0, high=5.0, unit="s"
         ),
