@@ -192,6 +192,27 @@ def test_refusals_are_typed() -> None:
     assert command.cannot_command is CannotCommand.NON_FINITE_INPUT
 
 
+def test_a_huge_finite_speed_is_refused_not_raised() -> None:
+    # Hypothesis found it: v = 1.1e308 overflows the look-ahead distances (d, lambda) to inf and
+    # tan(mu) raised "math domain error"; an overflowing intermediate is NON_FINITE_RESULT.
+    implement = ImplementGeometry(1.0, 0.0)
+    gains = PredictiveGains()
+    start, count = preview_window(gains, implement)
+    values = tuple(0.0 if k > count // 2 else 0.5 for k in range(count))
+    preview = CurvaturePreview(start, gains.preview_step, values, None)
+    command = predictive(
+        Deviation(0.0, 0.0, 0.5),
+        ControlGeometry(L, implement),
+        gains,
+        LIMITS,
+        Measurement(1.0972179652464244e308, 1.0),
+        preview,
+        Sliding(0.0, 0.0),
+    )
+    assert command.angle is None
+    assert command.cannot_command is CannotCommand.NON_FINITE_RESULT
+
+
 @pytest.mark.parametrize(
     ("field", "value"),
     [

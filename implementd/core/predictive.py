@@ -542,6 +542,10 @@ def predictive(
     )
     lam = v_t * gains.lag
     d = v_t * gains.dead_time
+    if not math.isfinite(d + lam):  # a huge (finite) speed overflows the look-ahead distances
+        return _refuse(
+            CannotCommand.NON_FINITE_RESULT, LawDiagnostics(tool_lateral=e0, alpha=alpha)
+        )
     ts = implement.ts
     placed = _tool_on_preview(y, th, implement, preview)
     if placed is None:
