@@ -113,7 +113,11 @@ from implementd.core.laws import (
     Measurement,
     SteeringCommand,
     SteeringLimits,
+    finish,
+    input_values,
+    refuse,
 )
+from implementd.core.ranges import require_within
 from implementd.errors import ConfigError
 
 __all__ = [
@@ -136,11 +140,6 @@ class Profile(StrEnum):
     CRITICAL = "critical"  # rho = (1 + x/D) e^{-x/D}
 
 
-def _range(key: str, value: float, low: float, high: float) -> None:
-    if not (math.isfinite(value) and low <= value <= high):
-        raise ConfigError(key, f"must be within [{low:g}, {high:g}], got {value!r}")
-
-
 @dataclass(frozen=True, slots=True)
 class PredictiveGains:
     """Settings of the predictive law (SI units; distances in metres of O's travel)."""
@@ -158,19 +157,19 @@ class PredictiveGains:
     min_decay: float = 0.02  # damping margin: slowest mode must decay at least this per m
 
     def __post_init__(self) -> None:
-        _range("predictive.horizon", self.horizon, 0.5, 50.0)
-        _range("predictive.preview", self.preview, 0.0, 100.0)
-        _range("predictive.convergence", self.convergence, 0.2, 50.0)
+        require_within("predictive.horizon", self.horizon, 0.5, 50.0)
+        require_within("predictive.preview", self.preview, 0.0, 100.0)
+        require_within("predictive.convergence", self.convergence, 0.2, 50.0)
         if not isinstance(self.points, int) or not 1 <= self.points <= 100:
             raise ConfigError(
                 "predictive.points", f"must be an integer in [1, 100], got {self.points!r}"
             )
-        _range("predictive.preview_step", self.preview_step, 0.01, 2.0)
-        _range("predictive.lag", self.lag, 0.0, 5.0)
-        _range("predictive.dead_time", self.dead_time, 0.0, 2.0)
-        _range("predictive.rate_limit", self.rate_limit, 1e-3, 100.0)
-        _range("predictive.max_speed", self.max_speed, 0.1, 20.0)
-        _range("predictive.min_decay", self.min_decay, 0.0, 1.0)
+        require_within("predictive.preview_step", self.preview_step, 0.01, 2.0)
+        require_within("predictive.lag", self.lag, 0.0, 5.0)
+        require_within("predictive.dead_time", self.dead_time, 0.0, 2.0)
+        require_within("predictive.rate_limit", self.rate_limit, 1e-3, 100.0)
+        require_within("predictive.max_speed", self.max_speed, 0.1, 20.0)
+        require_within("predictive.min_decay", self.min_decay, 0.0, 1.0)
         Profile(self.profile)
 
 
@@ -462,23 +461,7 @@ def equivalent_pd(gains: PredictiveGains, speed: float = 1.0) -> tuple[float, fl
 
 
 def _refuse(reason: CannotCommand, diagnostics: LawDiagnostics) -> SteeringCommand:
-    def finite(v: float | None) -> float | None:
-        return v if v is None or math.isfinite(v) else None
-
-    return SteeringCommand(
-        law=LawName.PREDICTIVE,
-        angle=None,
-        unsaturated=None,
-        saturated=False,
-        cannot_command=reason,
-        diagnostics=LawDiagnostics(
-            tool_lateral=finite(diagnostics.tool_lateral),
-            theta_desired=finite(diagnostics.theta_desired),
-            e_theta=finite(diagnostics.e_theta),
-            alpha=finite(diagnostics.alpha),
-            gamma=finite(diagnostics.gamma),
-        ),
-    )
+    return refuse(LawName.PREDICTIVE, reason, diagnostics)
 
 
 def _curvature_of(delta: float, wheelbase: float, beta_r: float, beta_f: float) -> float:
@@ -491,18 +474,8 @@ def _inputs_finite(
 ) -> bool:
     """Every input finite, used or not (laws.py's rule: a non-finite value anywhere means the
     estimator upstream is broken); shared by predictive and mpc."""
-    values = [
-        dev.lateral,
-        dev.angular,
-        dev.curvature,
-        dev.curvature_rate,
-        meas.speed,
-        meas.steering_angle,
-        slip.beta_r,
-        slip.beta_f,
-    ]
-    if dev.tool_lateral is not None:
-        values.append(dev.tool_lateral)
+    values = input_values(dev, meas)
+    values.extend((slip.beta_r, slip.beta_f))
     if preview is not None:
         values.extend((preview.start, preview.step))
         values.extend(preview.curvatures)
@@ -569,6 +542,10 @@ def predictive(
     )
     lam = v_t * gains.lag
     d = v_t * gains.dead_time
+    if not math.isfinite(d + lam):  # a huge (finite) speed overflows the look-ahead distances
+        return _refuse(
+            CannotCommand.NON_FINITE_RESULT, LawDiagnostics(tool_lateral=e0, alpha=alpha)
+        )
     ts = implement.ts
     placed = _tool_on_preview(y, th, implement, preview)
     if placed is None:
@@ -627,18 +604,9 @@ def predictive(
         alpha=alpha,
         gamma=gamma,
     )
-    if not (math.isfinite(unsaturated) and all(math.isfinite(x) for x in (th_err, kappa_r, gamma))):
+    if not math.isfinite(kappa_r):  # atan() would fold an infinite kappa_r into +-pi/2
         return _refuse(CannotCommand.NON_FINITE_RESULT, diagnostics)
-    limit = limits.max_angle
-    angle = min(max(unsaturated, -limit), limit)
-    return SteeringCommand(
-        law=LawName.PREDICTIVE,
-        angle=angle,
-        unsaturated=unsaturated,
-        saturated=angle != unsaturated,
-        cannot_command=None,
-        diagnostics=diagnostics,
-    )
+    return finish(LawName.PREDICTIVE, unsaturated, limits, diagnostics)
 
 
 # --------------------------------------------------------------------------------------------

@@ -318,6 +318,16 @@ _SPECS: Final[tuple[_MessageSpec, ...]] = (
     ),
 )
 
+# The messages of one physical value, one 0/1 flag and COUNTER (and CHECKSUM), as
+# (value signal, what the value is called in errors, flag signal).
+_ONE_VALUE: Final[Mapping[MessageKind, tuple[str, str, str]]] = MappingProxyType(
+    {
+        MessageKind.STEER_CMD: ("STEER_ANGLE_REQ", "angle", "STEER_ENABLE"),
+        MessageKind.STEER_ANGLE_SENSOR: ("WHEEL_ANGLE", "angle", "WHEEL_ANGLE_VALID"),
+        MessageKind.VEHICLE_SPEED: ("SPEED", "speed", "SPEED_VALID"),
+    }
+)
+
 # --------------------------------------------------------------------------------------------
 # Compiled view of the DBC
 # --------------------------------------------------------------------------------------------
@@ -736,19 +746,25 @@ class CanProtocol:
     def _dbc_value(self, kind: MessageKind, signal: str, si_value: float, what: str) -> float:
         return _finite(what, si_value) / self._codecs[kind].signals[signal].si
 
+    def _encode_one_value(
+        self, kind: MessageKind, si_value: float, flag: bool, counter: RollingCounter | int
+    ) -> can.Message:
+        """A message of one SI value, one 0/1 flag and COUNTER (:data:`_ONE_VALUE`)."""
+        signal, what, flag_signal = _ONE_VALUE[kind]
+        return self._encode(
+            kind,
+            {
+                signal: self._dbc_value(kind, signal, si_value, what),
+                flag_signal: 1 if flag else 0,
+                "COUNTER": _counter_value(counter),
+            },
+        )
+
     def encode_setpoint(
         self, angle_rad: float, enable: bool, counter: RollingCounter | int
     ) -> can.Message:
         """STEER_CMD: front-wheel angle request (rad, > 0 left), enable, counter, CRC."""
-        kind = MessageKind.STEER_CMD
-        return self._encode(
-            kind,
-            {
-                "STEER_ANGLE_REQ": self._dbc_value(kind, "STEER_ANGLE_REQ", angle_rad, "angle"),
-                "STEER_ENABLE": 1 if enable else 0,
-                "COUNTER": _counter_value(counter),
-            },
-        )
+        return self._encode_one_value(MessageKind.STEER_CMD, angle_rad, enable, counter)
 
     def encode_status(
         self,
@@ -784,27 +800,11 @@ class CanProtocol:
         self, angle_rad: float, valid: bool, counter: RollingCounter | int
     ) -> can.Message:
         """STEER_ANGLE_SENSOR, as the vehicle sends it (simulator, tests)."""
-        kind = MessageKind.STEER_ANGLE_SENSOR
-        return self._encode(
-            kind,
-            {
-                "WHEEL_ANGLE": self._dbc_value(kind, "WHEEL_ANGLE", angle_rad, "angle"),
-                "WHEEL_ANGLE_VALID": 1 if valid else 0,
-                "COUNTER": _counter_value(counter),
-            },
-        )
+        return self._encode_one_value(MessageKind.STEER_ANGLE_SENSOR, angle_rad, valid, counter)
 
     def encode_speed(self, speed: float, valid: bool, counter: RollingCounter | int) -> can.Message:
         """VEHICLE_SPEED (m/s, > 0 forward), as the vehicle sends it."""
-        kind = MessageKind.VEHICLE_SPEED
-        return self._encode(
-            kind,
-            {
-                "SPEED": self._dbc_value(kind, "SPEED", speed, "speed"),
-                "SPEED_VALID": 1 if valid else 0,
-                "COUNTER": _counter_value(counter),
-            },
-        )
+        return self._encode_one_value(MessageKind.VEHICLE_SPEED, speed, valid, counter)
 
     def encode_ecu_status(
         self,
