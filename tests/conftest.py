@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import structlog
 
 from implementd.core.estimation import LeverArm
 from implementd.core.geodesy import Datum
@@ -67,6 +68,17 @@ smoothing_length = 0.0
 fix_debounce = 0.2
 {extra}
 """
+
+
+@pytest.fixture(autouse=True)
+def _structlog_config_restored() -> Iterable[None]:
+    """A test that runs an entry point in-process (``main([...])``) configures structlog for the
+    whole process, as the entry point must; put the configuration back so that a later test's
+    ``structlog.testing.capture_logs`` sees every level again (order-independent suite)."""
+    saved = structlog.get_config()
+    yield
+    if structlog.get_config() != saved:
+        structlog.configure(**saved)
 
 
 @pytest.fixture(scope="session")
