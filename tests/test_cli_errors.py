@@ -545,7 +545,10 @@ def test_check_config_fails_a_state_file_below_a_regular_file(
     plain.write_text("", encoding="utf-8")
     code, checks, _ = check_config(tmp_path, f'[state]\nfile = "{plain}/state.json"', capsys)
     assert code == 1
-    assert checks["state.file"] == (f"FAIL {plain}/state.json: {plain} is a file, not a directory")
+    about = {name: line for name, line in checks.items() if f"{plain}/state.json" in line}
+    assert about == {
+        "state.file": f"FAIL {plain}/state.json: {plain} is a file, not a directory"
+    }  # and only there: no WARN "state ... [Errno 20] Not a directory" besides
 
 
 # ---- record -----------------------------------------------------------------------------------
