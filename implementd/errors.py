@@ -113,7 +113,14 @@ class UsageError(ImplementdError, ValueError):
 
 
 class CtlError(ImplementdError, OSError):
-    """The daemon could not be reached or its reply is not understood (exit 2)."""
+    """The daemon could not be reached or its reply is not understood (exit 2).
+
+    ``code`` names the case for ``ctl --json`` (docs/control-protocol.md, "Client errors"):
+    unreachable, no_reply, connection_lost or bad_reply."""
+
+    def __init__(self, message: str, code: str = "bad_reply") -> None:
+        super().__init__(message)
+        self.code = code
 
 
 class InstanceLockedError(ImplementdError, OSError):

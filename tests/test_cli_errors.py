@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -383,6 +384,39 @@ def test_ctl_json_rejection_goes_to_stdout_only(
     reply = json.loads(stdout)
     assert reply["error"]["code"] == "refused"
     assert "gnss_stale" in reply["error"]["details"]["faults"]
+
+
+def test_ctl_json_with_no_daemon_prints_one_json_error_on_stdout(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    missing = tmp_path / "none.sock"
+    code, stdout, err = run_main(["ctl", "--socket", str(missing), "--json", "status"], capsys)
+    assert (code, err) == (2, "")
+    assert stdout.count("\n") == 1
+    assert json.loads(stdout) == {
+        "id": None,
+        "ok": False,
+        "cmd": "status",
+        "error": {
+            "code": "unreachable",
+            "message": f"no daemon socket at {missing} (is implementd running?)",
+        },
+    }
+    # a socket file nobody listens on (a daemon that died): refused, the same shape
+    dead = tmp_path / "dead.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.bind(str(dead))
+    code, stdout, err = run_main(["ctl", "--json", "--socket", str(dead), "engage"], capsys)
+    assert (code, err) == (2, "")
+    reply = json.loads(stdout)
+    assert (reply["ok"], reply["cmd"], reply["error"]["code"]) == (False, "engage", "unreachable")
+    assert reply["error"]["message"].startswith(f"connection refused on {dead}")
+    # without --json: the one text line on stderr, as before
+    code, stdout, err = run_main(["ctl", "--socket", str(missing), "status"], capsys)
+    assert (code, stdout) == (2, "")
+    assert one_error_line(err) == (
+        f"implementd ctl: no daemon socket at {missing} (is implementd running?)"
+    )
 
 
 # ---- closed pipes -----------------------------------------------------------------------------

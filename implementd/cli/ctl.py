@@ -7,7 +7,10 @@ protocol is documented in :mod:`implementd.protocol.control`. Human-readable out
 Exit codes: 0 the request was carried out; 1 the daemon rejected it (the reply's error code and
 message go to stderr; with ``--json`` the reply on stdout is all that is printed); 2 the daemon
 cannot be reached, the reply is not understood, or bad usage (a NaN or infinite number
-included), one line on stderr.
+included), one line on stderr; with ``--json``, when the daemon cannot be reached or its reply
+is not understood, one JSON object on stdout instead, shaped as the daemon's refusals
+(``{"id": null, "ok": false, "cmd": ..., "error": {"code": "unreachable", "message": ...}}``,
+:func:`client_error`), nothing on stderr.
 """
 
 from __future__ import annotations
@@ -35,6 +38,9 @@ EXIT_OK = 0
 EXIT_REJECTED = 1
 EXIT_UNAVAILABLE = 2
 MAX_REPLY_BYTES = 4 * 1024 * 1024
+# ``ctl --json``'s own error codes, when there is no daemon reply (docs/control-protocol.md)
+UNREACHABLE = "unreachable"
+CONNECTION_LOST = "connection_lost"
 CLEAR_SCREEN = "\x1b[H\x1b[2J"
 
 FIX_NAMES = {
@@ -229,18 +235,24 @@ class ControlClient:
             sock.connect(self.path)
         except FileNotFoundError as err:
             sock.close()
-            raise CtlError(f"no daemon socket at {self.path} (is implementd running?)") from err
+            raise CtlError(
+                f"no daemon socket at {self.path} (is implementd running?)", UNREACHABLE
+            ) from err
         except ConnectionRefusedError as err:
             sock.close()
-            raise CtlError(f"connection refused on {self.path} (daemon not running?)") from err
+            raise CtlError(
+                f"connection refused on {self.path} (daemon not running?)", UNREACHABLE
+            ) from err
         except PermissionError as err:
             sock.close()
             raise CtlError(
-                f"permission denied on {self.path} (are you in the daemon's group?)"
+                f"permission denied on {self.path} (are you in the daemon's group?)", UNREACHABLE
             ) from err
         except OSError as err:
             sock.close()
-            raise CtlError(f"cannot connect to {self.path}: {err.strerror or err}") from err
+            raise CtlError(
+                f"cannot connect to {self.path}: {err.strerror or err}", UNREACHABLE
+            ) from err
         self._sock = sock
 
     def __enter__(self) -> ControlClient:
@@ -269,9 +281,13 @@ class ControlClient:
         except CtlError:
             raise  # from _read_line; an OSError itself
         except TimeoutError as err:
-            raise CtlError(f"no reply from the daemon within {self._sock.gettimeout()} s") from err
+            raise CtlError(
+                f"no reply from the daemon within {self._sock.gettimeout()} s", "no_reply"
+            ) from err
         except OSError as err:
-            raise CtlError(f"connection to the daemon lost: {err.strerror or err}") from err
+            raise CtlError(
+                f"connection to the daemon lost: {err.strerror or err}", CONNECTION_LOST
+            ) from err
         try:
             reply = json.loads(raw)
         except ValueError as err:
@@ -288,7 +304,7 @@ class ControlClient:
                 raise CtlError("the daemon's reply is too long")
             chunk = self._sock.recv(65536)
             if not chunk:
-                raise CtlError("the daemon closed the connection without replying")
+                raise CtlError("the daemon closed the connection without replying", CONNECTION_LOST)
             self._buffer += chunk
         line, _, self._buffer = self._buffer.partition(b"\n")
         return line
@@ -524,7 +540,10 @@ def run(args: argparse.Namespace, *, out: TextIO | None = None, err: TextIO | No
             else:
                 reply = client.request(request)
     except CtlError as error:
-        print(f"implementd ctl: {error}", file=stderr)
+        if args.json:  # a script gets one JSON object, shaped as the daemon's refusals
+            print(json.dumps(client_error(command, error)), file=stdout)
+        else:
+            print(f"implementd ctl: {error}", file=stderr)
         return EXIT_UNAVAILABLE
     if args.json:  # the reply, rejections included, on stdout and nowhere else
         print(json.dumps(reply, allow_nan=False), file=stdout)
@@ -535,6 +554,18 @@ def run(args: argparse.Namespace, *, out: TextIO | None = None, err: TextIO | No
     if not args.json:
         print(format_reply(command, reply), file=stdout)
     return EXIT_OK
+
+
+def client_error(command: str, error: CtlError) -> dict[str, object]:
+    """The reply ``ctl --json`` prints when there is none from the daemon: a refusal's shape
+    (``"id": null``), the code one of CtlError's."""
+    message = str(error)
+    return {
+        "id": None,
+        "ok": False,
+        "cmd": command,
+        "error": {"code": error.code, "message": message},
+    }
 
 
 def _watch(client: ControlClient, args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
