@@ -25,7 +25,8 @@ from implementd.sim.scenario import Run, load_scenario
 HEADER_LINE = ",".join((*TELEMETRY_HEADER, *SIM_EXTRA_HEADER))  # sim --out: truth + law columns
 
 
-RTK_LOG = Path(__file__).resolve().parent / "data" / "captures" / "nmea" / "gpsd" / "nmea-rtk.log"
+REPO = Path(__file__).resolve().parents[1]
+RTK_LOG = REPO / "tests" / "data" / "captures" / "nmea" / "gpsd" / "nmea-rtk.log"
 
 SCENARIO = """
 name = "cli-short"
@@ -239,6 +240,33 @@ def test_sim_uses_the_daemons_h5_policy(tmp_path: Path, capsys: pytest.CaptureFi
         row = next(line for line in stdout.splitlines() if line.startswith(f"{law} "))
         assert row.split()[6] == "FAIL"
         assert "tool_deviation" in stdout
+
+
+def test_sim_refusal_names_every_reason_not_only_the_first(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Backstepping with Ts -12 m on the R 8 m S-curve is unstable (k_y 0.21 > 1/12) and
+    violates H5 (reach 12.01 m > 8 m): the refusal said only the first."""
+    scenario = REPO / "config" / "scenarios" / "s-curve-r8.toml"
+    argv = ["sim", str(scenario), "--ts", "-12", "--law", "backstepping"]
+    code, stdout, stderr = run_main(argv, capsys)
+    assert (code, stdout) == (2, "")
+    assert stderr.count("\n") == 1
+    line = stderr.rstrip("\n")
+    assert line.startswith(
+        "implementd: error: control.k_y: k_y 0.21 with Ts -12 m: unstable, backstepping needs "
+        "k_y < 0.08 /m"
+    )
+    assert "; path: law backstepping needs H5: H5 violated for implement 'cli': " in line
+    assert "sqrt(Ts^2 + Ty^2) = 12.010 m >= smallest path radius 1/|c| = 8.009 m" in line
+    assert line.endswith("(run backstepping with Ts -12.00 m, Ty -0.50 m)")
+    # one reason, one named: desired-deviation's loop does not contain Ts (stable), H5 fails
+    code, stdout, stderr = run_main(
+        ["sim", str(scenario), "--ts", "-9", "--law", "desired-deviation"], capsys
+    )
+    assert (code, stdout) == (2, "")
+    assert stderr.startswith("implementd: error: path: law desired-deviation needs H5")
+    assert "control." not in stderr
 
 
 # ---- bad input: one line, exit 2, no traceback --------------------------------------------------

@@ -18,7 +18,14 @@ from implementd.core.connection import Connection
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
 from implementd.core.mpc import MPC_SOLVE_P99_S
-from implementd.core.selection import H5_LAWS, Tightest, check_law, h5_policy, law_refusal
+from implementd.core.selection import (
+    H5_LAWS,
+    Tightest,
+    check_law,
+    h5_policy,
+    law_refusal,
+    refusals,
+)
 from implementd.core.stability import analyse, settling_distance
 from implementd.errors import ConfigError, UnstableSettingsError
 from implementd.formats.config import DaemonConfig, parse_config
@@ -201,3 +208,43 @@ def test_h5_policy_refuses_only_the_laws_that_use_t(
     assert f"at s = {s:.2f} m" in policy.message
     if not policy.holds:
         assert "desired-deviation, backstepping, predictive, mpc cannot run" in policy.message
+
+
+@settings(max_examples=300, deadline=None)
+@given(**SETTINGS, radius=st.floats(0.5, 50.0))
+def test_refusals_name_every_reason_the_loop_and_h5_give(
+    law: LawName,
+    ts: float,
+    k_y: float,
+    k_theta: float,
+    kp: float,
+    kd: float,
+    min_damping: float,
+    radius: float,
+) -> None:
+    """Not the first reason only: the loop's refusal (check_law) and H5's (h5_policy), in that
+    order, each exactly when its own verdict refuses; no path, no H5 reason."""
+    gains = _gains(k_y, k_theta, kp, kd)
+    implement = ImplementGeometry(ts, -0.5, "x")
+    turn = Tightest(1.0 / radius, 12.0)
+    found = refusals(law, gains, implement, 50.0, turn, min_damping=min_damping)
+    loop_ok = analyse(law, gains, implement).acceptable(min_damping)
+    h5 = h5_policy(law, implement, turn)
+    expected = (["control"] if not loop_ok else []) + (["path"] if not h5.ok else [])
+    assert [r.key.partition(".")[0] for r in found] == expected
+    if not h5.ok:
+        assert found[-1].describe() == f"path: law {law.value} needs H5: {h5.message}"
+    no_path = refusals(law, gains, implement, 50.0, None, min_damping=min_damping)
+    assert [r.key.partition(".")[0] for r in no_path] == expected[: 1 - loop_ok]
+
+
+def test_refusals_of_backstepping_far_behind_on_an_r8_curve_are_two() -> None:
+    """The review's case in closed form: Ts -12 m, k_y 0.21 > -1/Ts = 0.083 /m (unstable) and
+    the reach sqrt(144 + 0.25) = 12.01 m >= 8 m (H5)."""
+    gains = _gains(0.21, 0.63, 0.5, 1.0)
+    found = refusals(
+        LawName.BACKSTEPPING, gains, ImplementGeometry(-12.0, -0.5, "x"), 50.0, Tightest(1 / 8, 5)
+    )
+    assert [r.key for r in found] == ["control.k_y", "path"]
+    assert "unstable, backstepping needs k_y < 0.08 /m" in found[0].reason
+    assert "sqrt(Ts^2 + Ty^2) = 12.010 m >= smallest path radius 1/|c| = 8.000 m" in found[1].reason

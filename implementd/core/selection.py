@@ -25,6 +25,10 @@ H5_VIOLATED per tick); classical and line-shift regulate O (y_d = 0 or -Ty) and 
 path. The path is judged by its tightest radius, 1/max|c| and the s where it occurs; a
 violation names that radius, its s, the reach and the laws concerned.
 
+Every reason (:func:`refusals`). A run or a setting can fail both: :func:`refusals` collects
+the loop's refusal and H5's, in that order, so that a refusal names every reason that applies
+(backstepping with Ts -12 m on an R 8 m path: unstable *and* H5), not the first found.
+
 Pure: no clock, no I/O.
 """
 
@@ -47,10 +51,12 @@ if TYPE_CHECKING:
 __all__ = [
     "H5_LAWS",
     "H5Policy",
+    "Refusal",
     "Tightest",
     "check_law",
     "h5_policy",
     "law_refusal",
+    "refusals",
     "tightest",
 ]
 
@@ -164,3 +170,46 @@ def h5_policy(law: LawName, implement: ImplementGeometry, turn: Tightest) -> H5P
     """The H5 verdict every entry point uses (module docstring; docs/h5.md)."""
     holds = check_h5(implement, turn.curvature).ok
     return H5Policy(law, implement, turn, holds, law in H5_LAWS)
+
+
+@dataclass(frozen=True, slots=True)
+class Refusal:
+    """One reason a law cannot run with its settings: the key it concerns and why."""
+
+    key: str  # control.k_y, control.kd, control.law, path
+    reason: str
+
+    def describe(self) -> str:
+        return f"{self.key}: {self.reason}"
+
+
+def refusals(
+    law: LawName,
+    gains: Gains,
+    implement: ImplementGeometry,
+    rate: float,
+    turn: Tightest | None,
+    *,
+    predictive: PredictiveGains | None = None,
+    min_damping: float = DEFAULT_MIN_DAMPING,
+    realtime: bool = True,
+) -> tuple[Refusal, ...]:
+    """Every reason ``law`` is refused (module doc): the closed loop (:func:`check_law`), then
+    H5 on the path whose tightest turn is ``turn`` (:func:`h5_policy`; None: no path). Empty
+    when it may run."""
+    found: list[Refusal] = []
+    try:
+        check_law(
+            law,
+            gains,
+            implement,
+            rate,
+            predictive=predictive,
+            min_damping=min_damping,
+            realtime=realtime,
+        )
+    except ConfigError as err:
+        found.append(Refusal(err.key, err.reason))
+    if turn is not None and not (h5 := h5_policy(law, implement, turn)).ok:
+        found.append(Refusal("path", f"law {law.value} needs H5: {h5.message}"))
+    return tuple(found)

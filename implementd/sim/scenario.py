@@ -35,11 +35,11 @@ from implementd.core.estimation import LeverArm
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
 from implementd.core.path import Path
-from implementd.core.selection import Tightest, check_law, h5_policy, tightest
+from implementd.core.selection import Tightest, refusals, tightest
 from implementd.core.sliding import SlidingObserverConfig
 from implementd.core.stability import DEFAULT_MIN_DAMPING
 from implementd.core.supervisor import SupervisorThresholds, fix_qualities_at_least
-from implementd.errors import ConfigError, ScenarioError
+from implementd.errors import ScenarioError
 from implementd.formats.config import ControlConfig, parse_sliding, read_steering
 from implementd.formats.paths import MAX_SEGMENT_NAME
 from implementd.formats.tomlread import Table, load_toml
@@ -485,24 +485,26 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
 
 
 def check_run(scenario: Scenario, run: Run, turn: Tightest | None = None) -> None:
-    """Refuse a run the daemon would refuse, before anything runs: its law's closed loop with
-    the scenario's gains and the run's Ts (core.selection.check_law, the key named), and H5 on
-    the path for a law that needs it. ``turn``: the path's tightest turn, when known."""
-    label = f"run {run.law.value} with Ts {run.implement.ts:+.2f} m, Ty {run.implement.ty:+.2f} m"
-    try:
-        check_law(
-            run.law,
-            scenario.gains,
-            run.implement,
-            scenario.control_rate,
-            min_damping=scenario.min_damping,
-            realtime=False,  # simulated time: mpc's solve budget is the daemon machine's
+    """Refuse a run the daemon would refuse, before anything runs, naming every reason
+    (core.selection.refusals): its law's closed loop with the scenario's gains and the run's
+    Ts (the key named), and H5 on the path for a law that needs it, joined with "; " in one
+    line. ``turn``: the path's tightest turn, when known."""
+    found = refusals(
+        run.law,
+        scenario.gains,
+        run.implement,
+        scenario.control_rate,
+        turn if turn is not None else tightest(scenario.path),
+        min_damping=scenario.min_damping,
+        realtime=False,  # simulated time: mpc's solve budget is the daemon machine's
+    )
+    if found:
+        label = (
+            f"run {run.law.value} with Ts {run.implement.ts:+.2f} m, Ty {run.implement.ty:+.2f} m"
         )
-    except ConfigError as err:
-        raise ScenarioError(err.key, f"{err.reason} ({label})") from err
-    h5 = h5_policy(run.law, run.implement, turn if turn is not None else tightest(scenario.path))
-    if not h5.ok:
-        raise ScenarioError("path", f"law {run.law.value} needs H5: {h5.message} ({label})")
+        first, *rest = found
+        reason = "; ".join([first.reason, *(other.describe() for other in rest)])
+        raise ScenarioError(first.key, f"{reason} ({label})")
 
 
 SEGMENT_KINDS = ("straight", "arc", "clothoid", "profile")
