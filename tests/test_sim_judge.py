@@ -14,6 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -463,3 +464,48 @@ def test_every_shipped_scenario_still_loads_and_is_judged() -> None:
         scenario = load_scenario(file)
         assert scenario.judging.max_saturation == 2.0, file
         assert math.isfinite(scenario.daemon.max_tool_error), file
+
+
+def test_an_implement_never_projectable_is_said_in_words_not_nan(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """--ts -12 classical on the R 8 m S-curve: T is 12 m behind O, before the path's start
+    until the daemon stops; the row printed nan for median, p95 and max and nothing said why."""
+    args = [str(SCENARIOS / "s-curve-r8.toml"), "--ts", "-12", "--law", "classical"]
+    code, lines = sim(args, capsys)
+    assert code == 1
+    assert not any("nan" in line for line in lines), lines
+    row = row_of(lines, "classical")
+    assert row[3:7] == ["-", "-", "-", "FAIL"]
+    (words,) = [line for line in lines if "projectable implement" in line]
+    assert words.startswith("  no tick with a projectable implement (")
+    (fail,) = [line for line in lines if line.startswith("  FAIL ")]
+    # the daemon's own y_T rested on T beyond the path's start when it stopped: said so
+    assert fail.startswith("  FAIL disengaged: fault condition: tool_deviation; ")
+    assert "; the implement not projectable onto the path: y_T from T's projection beyond " in fail
+
+
+def test_ticks_without_a_projectable_implement_are_counted(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """--ts -5: T behind the start for the first metres, then on the path: N of M ticks."""
+    args = [str(SCENARIOS / "s-curve-r8.toml"), "--ts", "-5", "--law", "classical"]
+    code, lines = sim(args, capsys)
+    assert code == 1
+    row = row_of(lines, "classical")
+    assert all(math.isfinite(float(value)) for value in row[3:6])
+    scenario = load_scenario(SCENARIOS / "s-curve-r8.toml", check_runs=False)
+    run = replace(scenario.runs[0], law=LawName.CLASSICAL)
+    run = replace(run, implement=replace(run.implement, ts=-5.0))
+    result = simulate(scenario, run)
+    assert result.verdict is not None
+    missing = int(np.count_nonzero(~np.isfinite(tool_errors(result))))
+    assert 0 < missing < len(result.rows)
+    assert (result.verdict.unprojectable, result.verdict.ticks) == (missing, len(result.rows))
+    assert (
+        f"  implement not projectable on {missing} of {len(result.rows)} ticks (T off the "
+        "path's ends or beyond the capture distance; |y_T| over the others)"
+    ) in lines
+    # a run whose T is on the path on every tick says nothing of it
+    code, lines = sim([str(SCENARIOS / "s-curve-r8.toml"), "--law", "classical"], capsys)
+    assert not any("projectable" in line for line in lines)

@@ -2,9 +2,10 @@
 
 Offline, every run of the scenario (or the one ``--law``/``--ts``/``--ty`` pick) is simulated
 as fast as the machine goes and one table row per run is printed: |y_T| median, p95 and max
-(the exact projection of the implement point onto the path). ``--live`` instead drives the
-simulated vehicle in real time against a running daemon, over a pseudo-terminal (NMEA) and
-python-can.
+(the exact projection of the implement point onto the path; ``-`` and a line in words when
+the implement projects onto the path on no tick, see :mod:`implementd.sim.judge`).
+``--live`` instead drives the simulated vehicle in real time against a running daemon, over
+a pseudo-terminal (NMEA) and python-can.
 """
 
 from __future__ import annotations
@@ -273,10 +274,11 @@ def _run_offline(args: argparse.Namespace) -> int:
         verdict = result.verdict
         word = "ok" if result.passed else "FAIL"
         failed += not result.passed
+        figures = (stats.median, stats.p95, stats.max) if stats.count else ()
+        columns = " ".join(f"{v:>8.3f}" for v in figures) or f"{'-':>8} {'-':>8} {'-':>8}"
         print(
             f"{run.law.value:<18} {run.implement.ts:>+6.2f} {run.implement.ty:>+6.2f} "
-            f"{stats.median:>8.3f} {stats.p95:>8.3f} {stats.max:>8.3f}  "
-            f"{word:<10} {result.cannot_command_ticks}"
+            f"{columns}  {word:<10} {result.cannot_command_ticks}"
         )
         if verdict is not None:
             print("\n".join(verdict.summary()))

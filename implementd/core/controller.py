@@ -115,6 +115,17 @@ class TickResult:
         return None if tool_match is None else tool_match.lateral
 
     @property
+    def tool_lateral_source(self) -> str | None:
+        """Where :attr:`tool_lateral` comes from: "projection" (T on the path), "law" (its y_T,
+        eq. RelationEcart or exact), "beyond an end" (T's projection past an end), None."""
+        tool_match = self.tool_match
+        if tool_match is not None and tool_match.status is MatchStatus.ON_PATH:
+            return "projection"
+        if self.law_tool_lateral is not None:
+            return "law"
+        return None if tool_match is None else "beyond an end"
+
+    @property
     def law_tool_lateral(self) -> float | None:
         """The y_T the law used (exact or eq. RelationEcart); None when it computed none."""
         command = self.command

@@ -36,6 +36,15 @@ true abscissa s (m) of its first occurrence, when
 
 The last two do not stop the run (the daemon would carry on). The summary also lists every
 mode change, each fault condition seen from t0 (first time) and the time spent in HOLD.
+
+Implement not projectable. The truth is judged where the true T projects onto the path (within
+its ends and the capture distance). The summary says on how many of the run's ticks it did not
+("implement not projectable on N of M ticks"; "no tick with a projectable implement" when on
+none: no |y_T| figures at all), never a NaN. The daemon itself judges y_T from its own
+projection of T, else the law's (eq. RelationEcart), else T's projection beyond an end, else
+none (its supervisor's tool_deviation, "y_T unknown"): when it stops or never engages on
+tool_deviation while its own T does not project, the failure says which of these it rested on
+("the implement not projectable onto the path: ..."), as the daemon would have.
 """
 
 from __future__ import annotations
@@ -89,6 +98,8 @@ class Verdict:
     longest_saturation: float  # s, the longest unbroken saturated stretch while engaged
     band: float
     max_saturation: float
+    ticks: int = 0  # the run's ticks after the run-in
+    unprojectable: int = 0  # of those, ticks where the true T does not project onto the path
 
     @property
     def passed(self) -> bool:
@@ -104,8 +115,25 @@ class Verdict:
             f"  modes: {modes or 'none'}; faults: {faults}; hold {self.hold_time:.2f} s; "
             f"longest saturation {self.longest_saturation:.2f} s",
         ]
+        projection = self.projection()
+        if projection is not None:
+            lines.append(f"  {projection}")
         lines += [f"  FAIL {failure.describe()}" for failure in self.failures]
         return tuple(lines)
+
+    def projection(self) -> str | None:
+        """Where the true |y_T| could not be judged, in words (None: on every tick)."""
+        if self.ticks and self.unprojectable == self.ticks:
+            return (
+                f"no tick with a projectable implement ({self.ticks} ticks): T never on the "
+                "path (within its ends and the capture distance), |y_T| unknown"
+            )
+        if self.unprojectable:
+            return (
+                f"implement not projectable on {self.unprojectable} of {self.ticks} ticks "
+                "(T off the path's ends or beyond the capture distance; |y_T| over the others)"
+            )
+        return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,7 +176,7 @@ class RunJudge:
         self.band = thresholds.max_tool_lateral if judging.band is None else judging.band
         self.max_saturation = judging.max_saturation
         self._period = period
-        self._t0: tuple[float, float, frozenset[Fault], str | None] | None = None
+        self._t0: tuple[float, float, frozenset[Fault], str | None, str] | None = None
         self._engaged_at: float | None = None
         self._failures: dict[str, Failure] = {}
         self._transitions: list[Transition] = []
@@ -157,6 +185,8 @@ class RunJudge:
         self._saturated_since: float | None = None
         self._longest = 0.0
         self._hold_angle: float | None = None
+        self._ticks = 0
+        self._unprojectable = 0
 
     @property
     def stopped(self) -> Failure | None:
@@ -171,15 +201,24 @@ class RunJudge:
         self._record(self.supervisor.step(offline_inputs(at, _Settled(at, best, at), None), at))
 
     def decide(
-        self, inputs: SupervisorInputs, t: float, s: float, *, started: bool
+        self,
+        inputs: SupervisorInputs,
+        t: float,
+        s: float,
+        *,
+        started: bool,
+        tool_source: str | None = "projection",
     ) -> SupervisorDecision:
-        """This tick's decision; ``started``: past the run-in, the operator may engage."""
+        """This tick's decision; ``started``: past the run-in, the operator may engage;
+        ``tool_source``: where the daemon's y_T comes from (``TickResult.tool_lateral_source``:
+        "projection" when its own estimated T projects onto the path)."""
         supervisor = self.supervisor
         decision = self._record(supervisor.step(inputs, t))
         if not started:
             return decision
         if self._t0 is None:
-            self._t0 = (t, s, decision.faults, decision.law_reason)
+            note = _projection_note(decision.faults, tool_source)
+            self._t0 = (t, s, decision.faults, decision.law_reason, note)
         if decision.faults:
             self._note_faults(decision.faults, t)
         ready = self._engaged_at is None and decision.mode is Mode.READY
@@ -188,7 +227,9 @@ class RunJudge:
             decision = self._record(supervisor.step(inputs, t))
         for transition in decision.transitions:
             if transition.from_mode is Mode.ENGAGED and transition.to_mode is not Mode.ENGAGED:
-                self._fail("disengaged", _fault_reason(transition, inputs, supervisor), t, s)
+                reason = _fault_reason(transition, inputs, supervisor)
+                reason += _projection_note(transition.faults, tool_source)
+                self._fail("disengaged", reason, t, s)
         if decision.command is CommandKind.HOLD:
             self._hold_ticks += 1
         return decision
@@ -212,7 +253,10 @@ class RunJudge:
         tool_err: float | None,
         saturated: bool,
     ) -> None:
-        """The truth of this tick, judged while engaged: the band and the saturation time."""
+        """The truth of this tick, judged while engaged: the band and the saturation time;
+        ``tool_err`` None: the true T does not project onto the path (counted, every tick)."""
+        self._ticks += 1
+        self._unprojectable += tool_err is None
         if decision.mode is not Mode.ENGAGED:
             self._saturated_since = None
             return
@@ -236,10 +280,11 @@ class RunJudge:
     def verdict(self) -> Verdict:
         failures = dict(self._failures)
         if self._engaged_at is None and self._t0 is not None:
-            t, s, faults, law_reason = self._t0
+            t, s, faults, law_reason, note = self._t0
             why = ", ".join(f.value for f in _ORDER if f in faults) or "not ready"
             if Fault.LAW_CANNOT_COMMAND in faults and law_reason:
                 why += f" (law: {law_reason})"
+            why += note
             failures["not engaged"] = Failure("not engaged", f"the daemon refuses: {why}", t, s)
         ordered = sorted(failures.values(), key=lambda f: f.t)
         return Verdict(
@@ -251,6 +296,8 @@ class RunJudge:
             longest_saturation=self._longest,
             band=self.band,
             max_saturation=self.max_saturation,
+            ticks=self._ticks,
+            unprojectable=self._unprojectable,
         )
 
     def _record(self, decision: SupervisorDecision) -> SupervisorDecision:
@@ -276,3 +323,17 @@ def _fault_reason(transition: Transition, inputs: SupervisorInputs, supervisor: 
     if Fault.OFF_PATH in faults and inputs.lateral is not None:
         reason += f"; estimated |y| {abs(inputs.lateral):.3f} m > {th.capture_distance:g} m"
     return reason
+
+
+_SOURCES = {
+    None: "y_T unknown",
+    "law": "y_T the law's (eq. RelationEcart)",
+    "beyond an end": "y_T from T's projection beyond the path's end",
+}
+
+
+def _projection_note(faults: frozenset[Fault], source: str | None) -> str:
+    """What the daemon's tool_deviation rests on when its own T does not project (module doc)."""
+    if Fault.TOOL_DEVIATION not in faults or source == "projection":
+        return ""
+    return f"; the implement not projectable onto the path: {_SOURCES.get(source, source)}"

@@ -340,7 +340,8 @@ def simulate(
             h5_ok=controller.h5_ok(),
             heading_uncertain=uncertain,
         )
-        decision = judge.decide(inputs, t, s_now, started=True)
+        source = None if result is None else result.tool_lateral_source
+        decision = judge.decide(inputs, t, s_now, started=True, tool_source=source)
         command = None if result is None else result.command
         law_angle = None if command is None else command.angle
         angle = judge.angle(decision, law_angle, steering_measured)
