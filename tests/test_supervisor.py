@@ -6,7 +6,7 @@ import itertools
 import math
 import re
 from collections.abc import Callable
-from dataclasses import fields, replace
+from dataclasses import fields
 from types import MappingProxyType
 from typing import Any
 
@@ -67,7 +67,7 @@ def healthy(now: float, **overrides: Any) -> SupervisorInputs:
         law_speed_too_low=False,
         h5_ok=True,
     )
-    return replace(base, **overrides)
+    return base._replace(**overrides)
 
 
 def ready_supervisor(

@@ -58,7 +58,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from types import MappingProxyType
-from typing import Final, Protocol
+from typing import Final, NamedTuple, Protocol
 
 import can
 
@@ -118,13 +118,16 @@ _STATUS_MAX_Y_T: Final = 30.0
 _FAULT_ORDER: Final = tuple(Fault)
 
 
-@dataclass(frozen=True, slots=True)
-class Snapshot:
+class Snapshot(NamedTuple):
     """Everything one tick computed, flat. None = the daemon did not have it (never NaN).
 
     Angles in radians, lengths in metres, times in monotonic seconds. Pose of O in the path's
     local ENU frame; ``s``..``path_status`` its projection; ``tool_lateral`` is y_T (see the
     module doc); ``law_*`` what the law returned. ``frames`` are to be sent now, in order.
+
+    A named tuple (immutable, typed, like :class:`~implementd.core.inputs.InputStatus`): built
+    once per tick, a frozen dataclass of this many fields cost about a tenth of the tick
+    (``object.__setattr__`` per field); read by attribute like one (docs/performance.md).
     """
 
     at: float
@@ -209,7 +212,7 @@ class Snapshot:
 
 
 _SNAPSHOT_FIELDS: Final = tuple(
-    f.name for f in fields(Snapshot) if f.name not in ("settings", "law_tick", "path")
+    name for name in Snapshot._fields if name not in ("settings", "law_tick", "path")
 )
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 from implementd.core.estimation import Pose2D
 from implementd.core.geometry import ImplementGeometry, tool_point
@@ -84,9 +85,11 @@ class ControlSettings:
         return replace(self, implement=implement)
 
 
-@dataclass(frozen=True, slots=True)
-class TickResult:
-    """What one tick computed; ``command`` is None when O could not be placed on the path."""
+class TickResult(NamedTuple):
+    """What one tick computed; ``command`` is None when O could not be placed on the path.
+
+    A named tuple (immutable, typed): built every tick, it must cost next to nothing.
+    """
 
     match: PathMatch | None
     tool_match: PathMatch | None

@@ -132,7 +132,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 from enum import StrEnum, unique
 from types import MappingProxyType
-from typing import Final
+from typing import Final, NamedTuple
 
 from implementd.core.states import BusState, MatchStatus
 from implementd.errors import ConfigError
@@ -429,9 +429,10 @@ def _check_fix_qualities(value: object) -> frozenset[int]:
     return frozenset(qualities)
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class SupervisorInputs:
+class SupervisorInputs(NamedTuple):
     """One tick's view of the inputs. Times: monotonic seconds of receipt, None = never.
+
+    A named tuple (immutable, typed), built once per tick: pass its fields by name.
 
     Flags are read fail-safe where a missing value is possible: ``encoder_valid``,
     ``autosteer_available``, ``path_loaded`` and ``h5_ok`` must be true to be healthy;
