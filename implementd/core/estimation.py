@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from implementd.core.angles import wrap_angle
 from implementd.errors import ConfigError
@@ -177,8 +178,7 @@ class Epoch:
     pitch: float = 0.0
 
 
-@dataclass(frozen=True, slots=True)
-class PoseEstimate:
+class PoseEstimate(NamedTuple):
     """The pose of O predicted for ``at``, with what it was built from."""
 
     pose: Pose2D

@@ -120,7 +120,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 from enum import StrEnum
 from types import MappingProxyType
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 from implementd.core.geometry import (
     ImplementGeometry,
@@ -186,8 +186,7 @@ def _require_positive_gains(section: str, gains: BacksteppingGains | ClassicalGa
         _require_positive(f"{section}.{key}", getattr(gains, key))
 
 
-@dataclass(frozen=True, slots=True)
-class Deviation:
+class Deviation(NamedTuple):
     """Frenet deviations of O, produced each tick by the path projection."""
 
     lateral: float  # y (m), > 0 when O is left of the path
@@ -310,8 +309,7 @@ class SteeringLimits:
             )
 
 
-@dataclass(frozen=True, slots=True)
-class Measurement:
+class Measurement(NamedTuple):
     speed: float  # v (m/s), forward > 0
     steering_angle: float  # measured front-wheel angle (rad), > 0 left
 

@@ -74,6 +74,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import NamedTuple
 
 from implementd.core.angles import wrap_angle
 from implementd.core.estimation import Pose2D
@@ -159,8 +160,7 @@ class SlidingFault(StrEnum):
     DIVERGED = "sliding-diverged"  # repeated innovation resets without converging in between
 
 
-@dataclass(frozen=True, slots=True)
-class SlidingEstimate:
+class SlidingEstimate(NamedTuple):
     """The observer's output; ``usable`` is what a law may rely on."""
 
     beta_rear: float
