@@ -79,7 +79,8 @@ from implementd.core.inputs import (
 from implementd.core.laws import CannotCommand, LawName, SteeringCommand
 from implementd.core.motion_heading import HeadingState, MotionHeadingInput
 from implementd.core.path import Path, PathMatch
-from implementd.core.sliding import SlidingObserver
+from implementd.core.sliding import ObserverState, SlidingObserver
+from implementd.core.sliding_laws import Compensation
 from implementd.core.states import BusState, MatchStatus
 from implementd.core.supervisor import (
     CommandKind,
@@ -116,6 +117,13 @@ _ENCODER_MARGIN: Final = math.radians(5.0)
 # |y_T| at or beyond this is not reported on CTRL_STATUS (its Y_T signal spans +-30 m).
 _STATUS_MAX_Y_T: Final = 30.0
 _FAULT_ORDER: Final = tuple(Fault)
+# An enum's .value is a property (a call each read): the tick maps its members instead.
+_SLIDING_STATE: Final[Mapping[ObserverState, str]] = MappingProxyType(
+    {state: state.value for state in ObserverState}
+)
+_COMPENSATION: Final[Mapping[Compensation, str]] = MappingProxyType(
+    {form: form.value for form in Compensation}
+)
 
 
 class Snapshot(NamedTuple):
@@ -371,6 +379,9 @@ class Connection:
         self._datum: Datum | None = None
         self.max_position_jump = 0.5
         self._encoder_limit = config.vehicle.max_steering_angle + _ENCODER_MARGIN
+        # read every tick; fixed for the daemon's life (config is not reloaded, settings are)
+        self._encoder_max_age = config.supervisor.encoder_max_age
+        self._speed_from_can = config.can.speed_from_can
         self._steering: SteeringReading | None = None  # last plausible encoder reading
         self._steering_implausible = False
         self._speed: SpeedReading | None = None
@@ -596,7 +607,7 @@ class Connection:
     def measured_angle(self, now: float) -> float | None:
         """The encoder's angle if it is fresh enough to steer by, else None."""
         steering = self._steering
-        if steering is None or now - steering.received_at > self.config.supervisor.encoder_max_age:
+        if steering is None or now - steering.received_at > self._encoder_max_age:
             return None
         return steering.angle
 
@@ -659,7 +670,7 @@ class Connection:
             encoder_at=encoder.fresh_at,
             encoder_valid=encoder.value_ok and not self._steering_implausible,
             speed_at=vehicle.input_status(InputKind.SPEED).accepted_at,
-            speed_from_can=self.config.can.speed_from_can,
+            speed_from_can=self._speed_from_can,
             ecu_at=vehicle.input_status(InputKind.READINESS).accepted_at,
             autosteer_available=available,
             ecu_override=override,
@@ -707,8 +718,8 @@ class Connection:
         if estimate is not None:
             pose = estimate.pose
             x, y, yaw, est_speed, age = pose.x, pose.y, pose.yaw, estimate.speed, estimate.age
-        sliding_state = slip.state.value  # an enum's .value is a property: read it once
-        idle = sliding_state == "idle"
+        state = slip.state
+        idle = state is ObserverState.IDLE
         snapshot = Snapshot(
             at=decision.at,
             frames=frames,
@@ -750,8 +761,8 @@ class Connection:
             sends_failed=health.sends_failed,
             beta_rear=None if idle else slip.beta_rear,
             beta_front=None if idle else slip.beta_front,
-            sliding_state=sliding_state,
-            compensation=(result.compensation.value if result is not None else "off"),
+            sliding_state=_SLIDING_STATE[state],
+            compensation=_COMPENSATION[result.compensation] if result is not None else "off",
             settings=settings,
             law_tick=result,
             path=controller.path if controller is not None else None,
