@@ -248,10 +248,10 @@ class GnssStamps(Protocol):
     def heading_at(self) -> float | None: ...
 
 
-@dataclass(frozen=True, slots=True)
-class CanInputs:
+class CanInputs(NamedTuple):
     """The vehicle side of a tick's supervisor inputs: CAN receipt times (monotonic s, None =
-    never), the readings' flags, the bus (fields as :class:`SupervisorInputs`)."""
+    never), the readings' flags, the bus (fields as :class:`SupervisorInputs`). A named tuple:
+    built every tick."""
 
     encoder_at: float | None
     encoder_valid: bool
