@@ -16,11 +16,11 @@ import can
 import numpy as np
 import pytest
 
-from implementd.core.connection import Connection, Snapshot
+from implementd.core.connection import CanInputs, Connection, Snapshot
 from implementd.core.estimation import Pose2D
 from implementd.core.inputs import InputKind
 from implementd.core.path import Path
-from implementd.core.supervisor import CommandKind, Fault, Mode
+from implementd.core.supervisor import CommandKind, Fault, Mode, SupervisorInputs
 from implementd.errors import ConfigError
 from implementd.formats.config import DaemonConfig
 from implementd.protocol.can import (
@@ -249,6 +249,79 @@ def test_the_snapshot_is_flat_and_as_dict_is_json_ready(world: Callable[..., Wor
     assert flat["lateral"] == pytest.approx(0.2, abs=0.02)
     assert flat["x"] == snap.x
     assert flat["faults"] == []
+
+
+def test_each_snapshot_field_holds_its_own_value(world: Callable[..., World]) -> None:
+    # The tick builds the snapshot (and the supervisor's inputs) by position, for speed: every
+    # field must come from its own source, neighbours of one type included.
+    w = world(lateral=0.2).engaged()
+    w.steering = math.radians(1.5)
+    w.step(1.2)
+    snap = snapshot(w)
+    result = snap.law_tick
+    assert result is not None
+    match, command = result.match, result.command
+    assert match is not None
+    assert command is not None
+    estimate = w.core.estimate(1.2)
+    assert estimate is not None
+    decision = w.core.supervisor.last_decision
+    assert decision is not None
+    expected = {
+        "at": decision.at,
+        "mode": decision.mode,
+        "faults": decision.faults,
+        "law_reason": decision.law_reason,
+        "command_kind": decision.command,
+        "transitions": decision.transitions,
+        "hold_since": decision.hold_since,
+        "x": estimate.pose.x,
+        "y": estimate.pose.y,
+        "yaw": estimate.pose.yaw,
+        "speed": estimate.speed,
+        "estimate_age": estimate.age,
+        "measured_angle": pytest.approx(math.radians(1.5), abs=1e-4),
+        "s": match.s,
+        "lateral": match.lateral,
+        "angular": match.angular,
+        "curvature": match.curvature,
+        "curvature_rate": match.curvature_rate,
+        "path_status": match.status,
+        "tool_lateral": result.tool_lateral,
+        "law_tool_lateral": result.law_tool_lateral,
+        "law": w.core.settings.law,
+        "law_angle": command.angle,
+        "law_unsaturated": command.unsaturated,
+        "saturated": command.saturated,
+        "cannot_command": command.cannot_command,
+        "angle": command.angle,
+        "enabled": True,
+        "path_loaded": True,
+        "h5_ok": True,
+        "can_state": w.core.bus_health.state,
+        "ticks": w.core.counters().ticks,
+        "epochs": w.core.counters().gnss["epochs"],
+        "settings": w.core.settings,
+        "path": w.core.controller.path if w.core.controller is not None else None,
+    }
+    assert {name: getattr(snap, name) for name in expected} == expected
+    assert snap.s != snap.lateral != snap.angular  # distinct values, so a swap would show
+    assert snap.law_angle != snap.law_unsaturated or not snap.saturated
+    inputs = w.core.supervisor.last_inputs
+    assert inputs is not None
+    assert (inputs.lateral, inputs.tool_lateral, inputs.path_status) == (
+        match.lateral,
+        result.tool_lateral,
+        match.status,
+    )
+    assert inputs.encoder_at == inputs.speed_at == inputs.ecu_at == 1.2
+    assert (inputs.fix_quality, inputs.gnss_at) == (4, w.core.estimator.gnss_at)
+
+
+def test_can_inputs_are_supervisor_inputs_fields_in_order() -> None:
+    # supervisor_inputs unpacks a CanInputs into SupervisorInputs by position.
+    first = SupervisorInputs._fields.index(CanInputs._fields[0])
+    assert SupervisorInputs._fields[first : first + len(CanInputs._fields)] == CanInputs._fields
 
 
 def test_encoder_freshness_has_one_owner(world: Callable[..., World]) -> None:

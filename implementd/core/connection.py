@@ -250,8 +250,8 @@ class GnssStamps(Protocol):
 
 class CanInputs(NamedTuple):
     """The vehicle side of a tick's supervisor inputs: CAN receipt times (monotonic s, None =
-    never), the readings' flags, the bus (fields as :class:`SupervisorInputs`). A named tuple:
-    built every tick."""
+    never), the readings' flags, the bus: :class:`SupervisorInputs`' fields ``encoder_at`` ..
+    ``can_send_failed_at``, in its order (tested). A named tuple: built every tick."""
 
     encoder_at: float | None
     encoder_valid: bool
@@ -286,28 +286,19 @@ def supervisor_inputs(
         None if command is None else command.cannot_command, sliding_fault
     )
     return SupervisorInputs(
-        gnss_at=gnss.gnss_at,
-        fix_quality=gnss.fix_quality,
-        heading_at=gnss.heading_at,
-        encoder_at=can_side.encoder_at,
-        encoder_valid=can_side.encoder_valid,
-        speed_at=can_side.speed_at,
-        speed_from_can=can_side.speed_from_can,
-        ecu_at=can_side.ecu_at,
-        autosteer_available=can_side.autosteer_available,
-        ecu_override=can_side.ecu_override,
-        ecu_fault=can_side.ecu_fault,
-        can_state=can_side.can_state,
-        can_send_failed_at=can_side.can_send_failed_at,
-        path_loaded=path_loaded,
-        path_status=None if match is None else match.status,
-        lateral=None if match is None else match.lateral,
-        tool_lateral=None if result is None else result.tool_lateral,
-        law_cannot_command=law_reason,
-        law_speed_too_low=speed_too_low,
-        h5_ok=h5_ok,
-        heading_uncertain=heading_uncertain,
-        position_jump=position_jump,
+        gnss.gnss_at,  # gnss_at
+        gnss.fix_quality,  # fix_quality
+        gnss.heading_at,  # heading_at
+        *can_side,  # encoder_at .. can_send_failed_at, in SupervisorInputs' order (tested)
+        path_loaded,  # path_loaded
+        None if match is None else match.status,  # path_status
+        None if match is None else match.lateral,  # lateral
+        None if result is None else result.tool_lateral,  # tool_lateral
+        law_reason,  # law_cannot_command
+        speed_too_low,  # law_speed_too_low
+        h5_ok,  # h5_ok
+        heading_uncertain,  # heading_uncertain
+        position_jump,  # position_jump
     )
 
 
@@ -667,16 +658,16 @@ class Connection:
         h5_ok = controller.h5_ok() if controller is not None else False
         estimator = self.estimator
         can_side = CanInputs(
-            encoder_at=encoder.fresh_at,
-            encoder_valid=encoder.value_ok and not self._steering_implausible,
-            speed_at=vehicle.input_status(InputKind.SPEED).accepted_at,
-            speed_from_can=self._speed_from_can,
-            ecu_at=vehicle.input_status(InputKind.READINESS).accepted_at,
-            autosteer_available=available,
-            ecu_override=override,
-            ecu_fault=ecu_fault,
-            can_state=health.state,
-            can_send_failed_at=health.last_send_failure_at,
+            encoder.fresh_at,  # encoder_at
+            encoder.value_ok and not self._steering_implausible,  # encoder_valid
+            vehicle.input_status(InputKind.SPEED).accepted_at,  # speed_at
+            self._speed_from_can,  # speed_from_can
+            vehicle.input_status(InputKind.READINESS).accepted_at,  # ecu_at
+            available,  # autosteer_available
+            override,  # ecu_override
+            ecu_fault,  # ecu_fault
+            health.state,  # can_state
+            health.last_send_failure_at,  # can_send_failed_at
         )
         inputs = supervisor_inputs(
             estimator,
@@ -721,52 +712,52 @@ class Connection:
         state = slip.state
         idle = state is ObserverState.IDLE
         snapshot = Snapshot(
-            at=decision.at,
-            frames=frames,
-            mode=decision.mode,
-            faults=faults,
-            first_fault=first_fault,
-            law_reason=decision.law_reason,
-            command_kind=kind,
-            transitions=decision.transitions,
-            hold_since=decision.hold_since,
-            angle=angle,
-            enabled=enabled,
-            x=x,
-            y=y,
-            yaw=yaw,
-            speed=est_speed,
-            estimate_age=age,
-            fix_quality=estimator.fix_quality,
-            measured_angle=measured,
-            path_loaded=controller is not None,
-            s=s,
-            lateral=lateral,
-            angular=angular,
-            curvature=curvature,
-            curvature_rate=curvature_rate,
-            path_status=path_status,
-            tool_lateral=tool,
-            law_tool_lateral=law_tool,
-            law=settings.law,
-            law_angle=law_angle,
-            law_unsaturated=law_unsaturated,
-            saturated=saturated,
-            cannot_command=cannot,
-            h5_ok=h5_ok,
-            can_state=health.state,
-            ticks=self._ticks,
-            epochs=estimator.epochs_paired,
-            can_rejected=sum(vehicle.rejections.values()) + health.error_frames,
-            sends_failed=health.sends_failed,
-            beta_rear=None if idle else slip.beta_rear,
-            beta_front=None if idle else slip.beta_front,
-            sliding_state=_SLIDING_STATE[state],
-            compensation=_COMPENSATION[result.compensation] if result is not None else "off",
-            settings=settings,
-            law_tick=result,
-            path=controller.path if controller is not None else None,
-            segment=(
+            decision.at,  # at
+            frames,  # frames
+            decision.mode,  # mode
+            faults,  # faults
+            first_fault,  # first_fault
+            decision.law_reason,  # law_reason
+            kind,  # command_kind
+            decision.transitions,  # transitions
+            decision.hold_since,  # hold_since
+            angle,  # angle
+            enabled,  # enabled
+            x,  # x
+            y,  # y
+            yaw,  # yaw
+            est_speed,  # speed
+            age,  # estimate_age
+            estimator.fix_quality,  # fix_quality
+            measured,  # measured_angle
+            controller is not None,  # path_loaded
+            s,  # s
+            lateral,  # lateral
+            angular,  # angular
+            curvature,  # curvature
+            curvature_rate,  # curvature_rate
+            path_status,  # path_status
+            tool,  # tool_lateral
+            law_tool,  # law_tool_lateral
+            settings.law,  # law
+            law_angle,  # law_angle
+            law_unsaturated,  # law_unsaturated
+            saturated,  # saturated
+            cannot,  # cannot_command
+            h5_ok,  # h5_ok
+            health.state,  # can_state
+            self._ticks,  # ticks
+            estimator.epochs_paired,  # epochs
+            sum(vehicle.rejections.values()) + health.error_frames,  # can_rejected
+            health.sends_failed,  # sends_failed
+            None if idle else slip.beta_rear,  # beta_rear
+            None if idle else slip.beta_front,  # beta_front
+            _SLIDING_STATE[state],  # sliding_state
+            _COMPENSATION[result.compensation] if result is not None else "off",  # compensation
+            settings,  # settings
+            result,  # law_tick
+            controller.path if controller is not None else None,  # path
+            (  # segment
                 controller.path.segment_name_at(s)
                 if controller is not None and s is not None
                 else None
