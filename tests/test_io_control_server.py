@@ -536,16 +536,19 @@ def test_the_reply_to_a_change_comes_after_its_state_write(tmp_path: Path, sock_
     async def main() -> None:
         async with server_for(world, path):
             reader, writer = await asyncio.open_unix_connection(str(path))
-            for k, k_y in enumerate((0.25, 0.26, 0.27, 0.28)):
+            values = (0.25, 0.26, 0.27, 0.28)
+            for k, k_y in enumerate(values):
                 writer.write(json.dumps({"id": k, "cmd": "gains", "k_y": k_y}).encode() + b"\n")
             await writer.drain()
-            for k, k_y in enumerate((0.25, 0.26, 0.27, 0.28)):
+            for k in range(len(values)):
                 reply = await read_reply(reader)
                 assert reply["id"] == k
                 assert reply["persisted"] is True
                 saved = store.load()  # on disk before the reply went out
                 assert saved is not None
-                assert saved.gains.backstepping.k_y == k_y
+                # This change, or a later pipelined one the server has saved since (on a busy
+                # machine the client reads the file after the next write): never an earlier one.
+                assert saved.gains.backstepping.k_y in values[k:]
             writer.close()
 
     run(main())
