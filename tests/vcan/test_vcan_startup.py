@@ -56,8 +56,12 @@ def test_interface_that_appears_after_start_is_opened(
             time.sleep(0.1)
         assert status is not None, daemon.log.tail()
         assert status["mode"] == "standby", status
-        names = [e["event"] for e in daemon.log.events()]
-        assert "can_link_unavailable" in names, daemon.log.tail()
+        # The control socket opens before the CAN link is tried (the single-instance order), so
+        # the warning may follow the first status reply: wait for it, within the start-up bound.
+        while "can_link_unavailable" not in [e["event"] for e in daemon.log.events()]:
+            assert time.monotonic() < deadline, daemon.log.tail()
+            assert daemon.alive(), daemon.log.tail()
+            time.sleep(0.1)
         mark = daemon.log.mark()
 
         vcan_link.create()  # the adapter arrives
