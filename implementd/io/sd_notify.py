@@ -56,7 +56,7 @@ import os
 import re
 import socket
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import structlog
 from structlog.typing import FilteringBoundLogger
@@ -80,13 +80,17 @@ _RETRY_FRACTION = 0.25
 
 @dataclass(frozen=True, slots=True)
 class NotifyStats:
-    """Counters since construction; ``last_error`` describes the most recent failure."""
+    """Counters since construction; ``last_error`` describes the most recent failure.
 
-    sent: int
-    failed: int
-    rejected: int
-    watchdog_pings: int
-    last_error: str | None
+    Immutable: the notifier replaces its value on each change (a datagram sent or failed, an
+    assignment rejected, a keep-alive), so :attr:`SdNotifier.stats` hands out the current one.
+    """
+
+    sent: int = 0
+    failed: int = 0
+    rejected: int = 0
+    watchdog_pings: int = 0
+    last_error: str | None = None
 
 
 class _UnsupportedAddressError(ValueError):
@@ -208,12 +212,8 @@ class SdNotifier:
         self._closed = False
         self._next_ping: float | None = None
         self._last_status: str | None = None
-        self._sent = 0
-        self._failed = 0
-        self._rejected = 0
-        self._pings = 0
-        self._streak = 0
-        self._last_error: str | None = None
+        self._stats = NotifyStats()
+        self._streak = 0  # consecutive failed sends
 
     @classmethod
     def from_environment(
@@ -269,13 +269,7 @@ class SdNotifier:
 
     @property
     def stats(self) -> NotifyStats:
-        return NotifyStats(
-            sent=self._sent,
-            failed=self._failed,
-            rejected=self._rejected,
-            watchdog_pings=self._pings,
-            last_error=self._last_error,
-        )
+        return self._stats
 
     # -- messages ------------------------------------------------------------------------------
 
@@ -291,7 +285,7 @@ class SdNotifier:
         for assignment in assignments:
             key, sep, value = assignment.partition("=")
             if not sep or not _KEY.match(key):
-                self._rejected += 1
+                self._stats = replace(self._stats, rejected=self._stats.rejected + 1)
                 self._log.warning("sd_notify_assignment_rejected", assignment=assignment)
                 return False
             lines.append(f"{key}={_clean_value(value)}")
@@ -340,7 +334,7 @@ class SdNotifier:
             return False
         sent = self.notify("WATCHDOG=1")
         if sent:
-            self._pings += 1
+            self._stats = replace(self._stats, watchdog_pings=self._stats.watchdog_pings + 1)
         return sent
 
     def watchdog_tick(self, now: float) -> bool:
@@ -384,19 +378,19 @@ class SdNotifier:
                 self._sock = sock
             self._sock.sendto(payload.encode("utf-8", "surrogateescape"), self._address)
         except Exception as err:  # OSError above all; never into the control loop
-            self._failed += 1
+            stats = replace(self._stats, failed=self._stats.failed + 1, last_error=_describe(err))
+            self._stats = stats
             self._streak += 1
-            self._last_error = _describe(err)
             if self._streak & (self._streak - 1) == 0:
                 self._log.warning(
                     "sd_notify_send_failed",
-                    error=self._last_error,
+                    error=stats.last_error,
                     message=payload.split("\n", 1)[0],
                     streak=self._streak,
-                    failed=self._failed,
+                    failed=stats.failed,
                 )
             return False
-        self._sent += 1
+        self._stats = replace(self._stats, sent=self._stats.sent + 1)
         if self._streak:
             self._log.info("sd_notify_send_recovered", after_failures=self._streak)
             self._streak = 0
