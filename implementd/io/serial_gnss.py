@@ -116,19 +116,26 @@ class SerialSettings:
             )
 
 
-class GnssSerialStats(TypedDict):
-    """A snapshot of :attr:`GnssSerialSource.stats`."""
+class _SerialCounters(TypedDict):
+    """What a :class:`GnssSerialSource` counts, in one dict it updates in place (copied into
+    :attr:`GnssSerialSource.stats`). The bytes and chunks read are attributes of their own:
+    they change with every chunk, and a plain attribute is the cheaper update there."""
 
-    port: str
-    connected: bool
-    bytes_read: int
-    chunks_read: int
     connects: int  # successful opens
     reconnects: int  # successful opens after a loss
     disconnects: int  # connections lost (not counting close())
     open_failures: int
     callback_errors: int  # exceptions raised by on_bytes / on_lost
     last_error: str | None  # the latest open failure or loss, for humans
+
+
+class GnssSerialStats(_SerialCounters):
+    """A snapshot of :attr:`GnssSerialSource.stats`."""
+
+    port: str
+    connected: bool
+    bytes_read: int
+    chunks_read: int
 
 
 class _OpenAttempt:
@@ -170,12 +177,14 @@ class GnssSerialSource:
         self._running = False
         self._bytes_read = 0
         self._chunks_read = 0
-        self._connects = 0
-        self._reconnects = 0
-        self._disconnects = 0
-        self._open_failures = 0
-        self._callback_errors = 0
-        self._last_error: str | None = None
+        self._counters = _SerialCounters(
+            connects=0,
+            reconnects=0,
+            disconnects=0,
+            open_failures=0,
+            callback_errors=0,
+            last_error=None,
+        )
 
     @property
     def settings(self) -> SerialSettings:
@@ -193,12 +202,7 @@ class GnssSerialSource:
             connected=self.connected,
             bytes_read=self._bytes_read,
             chunks_read=self._chunks_read,
-            connects=self._connects,
-            reconnects=self._reconnects,
-            disconnects=self._disconnects,
-            open_failures=self._open_failures,
-            callback_errors=self._callback_errors,
-            last_error=self._last_error,
+            **self._counters,
         )
 
     # ----------------------------------------------------------------------------------------
@@ -221,8 +225,8 @@ class GnssSerialSource:
                         port.close()
                     break
                 if port is None:
-                    self._open_failures += 1
-                    self._last_error = error
+                    self._counters["open_failures"] += 1
+                    self._counters["last_error"] = error
                     failures += 1
                     if failures == 1:
                         log = self._log.info if after_loss else self._log.warning
@@ -243,8 +247,8 @@ class GnssSerialSource:
                 reason = await self._serve(loop, port, reconnect=after_loss)
                 if reason is None:  # close()
                     break
-                self._disconnects += 1
-                self._last_error = reason
+                self._counters["disconnects"] += 1
+                self._counters["last_error"] = reason
                 after_loss = True
                 self._log.warning("gnss_serial_lost", port=settings.port, error=reason)
                 if loop.time() - connected_at >= settings.reconnect_max:
@@ -307,15 +311,16 @@ class GnssSerialSource:
         lost: asyncio.Future[str | None] = loop.create_future()
         self._port, self._fd, self._loop, self._lost = port, fd, loop, lost
         loop.add_reader(fd, self._on_readable)
-        self._connects += 1
+        counters = self._counters
+        counters["connects"] += 1
         if reconnect:
-            self._reconnects += 1
+            counters["reconnects"] += 1
         self._log.info(
             "gnss_serial_connected",
             port=settings.port,
             device=os.path.realpath(settings.port),
             baudrate=settings.baudrate,
-            reconnects=self._reconnects,
+            reconnects=counters["reconnects"],
         )
         try:
             while not lost.done():
@@ -379,8 +384,9 @@ class GnssSerialSource:
             self._callback_failed(err)
 
     def _callback_failed(self, err: Exception) -> None:
-        self._callback_errors += 1
-        count = self._callback_errors
+        counters = self._counters
+        counters["callback_errors"] += 1
+        count = counters["callback_errors"]
         if count & (count - 1) == 0:  # 1, 2, 4, 8, ...: visible but bounded
             self._log.error(
                 "gnss_bytes_callback_failed",
