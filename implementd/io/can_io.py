@@ -159,7 +159,19 @@ class CanSettings:
             )
 
 
-class CanLinkStats(TypedDict):
+class _LinkCounters(TypedDict):
+    """What a :class:`CanLink` counts, in one dict it updates in place (copied into
+    :attr:`CanLink.stats`). The frames received are an attribute of their own: they change
+    with every frame, and a plain attribute is the cheaper update there."""
+
+    notifier_errors: int  # receive failures reported through on_error
+    callback_errors: int  # exceptions raised by on_frame / on_send_result
+    opens: int  # successful opens (start or reopen)
+    reopen_attempts: int
+    last_error: str | None  # the latest open, receive or send failure, for humans
+
+
+class CanLinkStats(_LinkCounters):
     """A snapshot of :attr:`CanLink.stats`. Counts since construction (across reopens)."""
 
     interface: str
@@ -168,11 +180,6 @@ class CanLinkStats(TypedDict):
     failed: bool  # the receive side failed; waiting for reopen()
     kernel_filters: bool  # DBC kernel filters installed on the current bus
     frames_received: int  # every frame the listener handled (incl. error frames)
-    notifier_errors: int  # receive failures reported through on_error
-    callback_errors: int  # exceptions raised by on_frame / on_send_result
-    opens: int  # successful opens (start or reopen)
-    reopen_attempts: int
-    last_error: str | None  # the latest open, receive or send failure, for humans
 
 
 def _describe(exc: BaseException) -> str:
@@ -345,11 +352,9 @@ class CanLink:
         self._stale_reported = True  # a new link is stale; no warning for that
         # counters
         self._frames_received = 0
-        self._notifier_errors = 0
-        self._callback_errors = 0
-        self._opens = 0
-        self._reopen_attempts = 0
-        self._last_error: str | None = None
+        self._counters = _LinkCounters(
+            notifier_errors=0, callback_errors=0, opens=0, reopen_attempts=0, last_error=None
+        )
         # rate-limited logging
         self._send_streak = 0  # consecutive send failures
         self._send_summary_at = -math.inf
@@ -373,7 +378,7 @@ class CanLink:
 
     @property
     def last_error(self) -> str | None:
-        return self._last_error
+        return self._counters["last_error"]
 
     @property
     def stats(self) -> CanLinkStats:
@@ -385,11 +390,7 @@ class CanLink:
             failed=self._failed,
             kernel_filters=self._filtered,
             frames_received=self._frames_received,
-            notifier_errors=self._notifier_errors,
-            callback_errors=self._callback_errors,
-            opens=self._opens,
-            reopen_attempts=self._reopen_attempts,
-            last_error=self._last_error,
+            **self._counters,
         )
 
     @property
@@ -463,7 +464,7 @@ class CanLink:
             try:
                 await self._open()
             except can.CanInitializationError as err:
-                self._last_error = f"open: {_describe(err)}"
+                self._counters["last_error"] = f"open: {_describe(err)}"
                 raise
 
     async def reopen(self, *, max_attempts: int | None = None) -> bool:
@@ -496,16 +497,17 @@ class CanLink:
                     return False
                 await self._teardown()
                 attempt += 1
-                self._reopen_attempts += 1
+                self._counters["reopen_attempts"] += 1
                 try:
                     await self._open()
                 except can.CanInitializationError as err:
-                    self._last_error = f"open: {_describe(err)}"
+                    error = f"open: {_describe(err)}"
+                    self._counters["last_error"] = error
                     log = self._log.warning if attempt == 1 else self._log.debug
                     log(
                         "can_reopen_failed",
                         channel=settings.channel,
-                        error=self._last_error,
+                        error=error,
                         attempt=attempt,
                         retry_in=delay,
                     )
@@ -545,7 +547,7 @@ class CanLink:
         self._threaded, self._filtered, self._failed = threaded, filtered, False
         self._opened_at = self._clock()
         self._last_frame_at = None
-        self._opens += 1
+        self._counters["opens"] += 1
         self._log.info(
             "can_bus_opened",
             interface=settings.interface,
@@ -553,7 +555,7 @@ class CanLink:
             bitrate=settings.bitrate,
             kernel_filters=filtered,
             reader="thread" if threaded else "fd",
-            opens=self._opens,
+            opens=self._counters["opens"],
         )
 
     async def _create_bus(self, loop: asyncio.AbstractEventLoop) -> can.BusABC:
@@ -649,22 +651,24 @@ class CanLink:
             self._callback_failed("can_frame_callback_failed", err)
 
     def _callback_failed(self, event: str, err: Exception) -> None:
-        self._callback_errors += 1
-        count = self._callback_errors
+        counters = self._counters
+        counters["callback_errors"] += 1
+        count = counters["callback_errors"]
         if count & (count - 1) == 0:  # 1, 2, 4, 8, ...: visible but bounded
             self._log.error(event, error=repr(err), count=count, exc_info=True)
 
     def _on_receive_error(self, listener: _Listener, exc: Exception) -> None:
         if listener is not self._listener:  # pragma: no cover - inactive listeners are muted
             return
-        self._notifier_errors += 1
+        counters = self._counters
+        counters["notifier_errors"] += 1
         self._failed = True
-        self._last_error = f"receive: {_describe(exc)}"
+        counters["last_error"] = f"receive: {_describe(exc)}"
         self._log.error(
             "can_receive_failed",
             channel=self._settings.channel,
-            error=self._last_error,
-            notifier_errors=self._notifier_errors,
+            error=counters["last_error"],
+            notifier_errors=counters["notifier_errors"],
         )
         notifier = self._notifier
         if notifier is not None and not notifier.stopped:
@@ -705,7 +709,7 @@ class CanLink:
 
     def _send_failed(self, reason: str, now: float) -> bool:
         self._report_send(False, reason, now)
-        self._last_error = f"send: {reason}"
+        self._counters["last_error"] = f"send: {reason}"
         self._send_streak += 1
         self._send_summary_count += 1
         if self._send_streak == 1 or now - self._send_summary_at >= LOG_SUMMARY_INTERVAL:
