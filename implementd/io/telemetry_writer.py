@@ -178,20 +178,28 @@ def _header_bytes() -> bytes:
 # The writer
 
 
-class TelemetryWriterStats(TypedDict):
-    """A snapshot of :attr:`TelemetryWriter.stats` (counts of rows unless said otherwise)."""
+class _WriterCounters(TypedDict):
+    """What a :class:`TelemetryWriter`'s worker thread counts, in one dict it updates in place
+    (copied into :attr:`TelemetryWriter.stats`). The rows queued and dropped are attributes of
+    their own: :meth:`TelemetryWriter.write` updates them on the loop with every row, and a
+    plain attribute is the cheaper update there."""
 
-    file: str
-    rows_queued: int  # accepted by write()
     rows_written: int  # written and fsync'ed
-    rows_dropped: int  # pushed out of a full queue, or written after close()
     rows_lost: int  # in a batch whose write failed
-    pending: int  # queued, not yet handed to the worker
     write_errors: int
     rotations: int
     flushes: int
     max_flush_seconds: float
     last_error: str | None
+
+
+class TelemetryWriterStats(_WriterCounters):
+    """A snapshot of :attr:`TelemetryWriter.stats` (counts of rows unless said otherwise)."""
+
+    file: str
+    rows_queued: int  # accepted by write()
+    rows_dropped: int  # pushed out of a full queue, or written after close()
+    pending: int  # queued, not yet handed to the worker
 
 
 def _rotated(file: Path, index: int) -> Path:
@@ -254,15 +262,16 @@ class TelemetryWriter:
         self._closed_file = False
         # Counters (ints: written by one thread, read by the other).
         self._rows_queued = 0
-        self._rows_written = 0
         self._rows_dropped = 0
-        self._rows_lost = 0
-        self._write_errors = 0
-        self._logged_errors = 0
-        self._rotations = 0
-        self._flushes = 0
-        self._max_flush = 0.0
-        self._last_error: str | None = None
+        self._counters = _WriterCounters(
+            rows_written=0,
+            rows_lost=0,
+            write_errors=0,
+            rotations=0,
+            flushes=0,
+            max_flush_seconds=0.0,
+            last_error=None,
+        )
 
     # -- loop side --------------------------------------------------------------------------
 
@@ -279,15 +288,9 @@ class TelemetryWriter:
         return TelemetryWriterStats(
             file=str(self._file),
             rows_queued=self._rows_queued,
-            rows_written=self._rows_written,
             rows_dropped=self._rows_dropped,
-            rows_lost=self._rows_lost,
             pending=len(self._pending),
-            write_errors=self._write_errors,
-            rotations=self._rotations,
-            flushes=self._flushes,
-            max_flush_seconds=self._max_flush,
-            last_error=self._last_error,
+            **self._counters,
         )
 
     def write(
@@ -350,7 +353,7 @@ class TelemetryWriter:
         self._next_flush_at = self._clock() + self._flush_interval
         if not lines and self._started and self._meta is self._meta_written:
             return
-        errors = self._write_errors
+        errors = self._counters["write_errors"]
         # Shielded: cancelling this await (run() being cancelled) must not cancel a batch still
         # queued behind another in the worker, or its lines would be neither written nor lost.
         await asyncio.shield(loop.run_in_executor(self._worker(), self._write_batch, lines))
@@ -364,7 +367,7 @@ class TelemetryWriter:
         loop = asyncio.get_running_loop()
         lines = list(self._pending)
         self._pending.clear()
-        errors = self._write_errors
+        errors = self._counters["write_errors"]
         await asyncio.shield(loop.run_in_executor(self._worker(), self._finish, lines))
         self._log_errors(errors)
         executor, self._executor = self._executor, None
@@ -377,17 +380,18 @@ class TelemetryWriter:
         return self._executor
 
     def _log_errors(self, before: int) -> None:
-        if self._write_errors == before:
+        counters = self._counters
+        if counters["write_errors"] == before:
             return
         # 1st, 2nd, 4th, 8th... error: a full disk is visible without flooding the journal.
-        for count in range(before + 1, self._write_errors + 1):
+        for count in range(before + 1, counters["write_errors"] + 1):
             if count & (count - 1) == 0:
                 self._log.error(
                     "telemetry_write_failed",
                     file=str(self._file),
-                    error=self._last_error,
-                    errors=self._write_errors,
-                    rows_lost=self._rows_lost,
+                    error=counters["last_error"],
+                    errors=counters["write_errors"],
+                    rows_lost=counters["rows_lost"],
                 )
                 break
 
@@ -427,14 +431,16 @@ class TelemetryWriter:
                 if self._meta is not self._meta_written:
                     self._write_meta()
             except OSError as err:
-                self._write_errors += 1
-                self._last_error = f"{type(err).__name__}: {err}"
+                self._counters["write_errors"] += 1
+                self._counters["last_error"] = f"{type(err).__name__}: {err}"
                 self._recover()
             finally:
-                self._rows_written += done
-                self._rows_lost += len(lines) - done
-                self._flushes += 1
-                self._max_flush = max(self._max_flush, self._clock() - began)
+                counters = self._counters
+                counters["rows_written"] += done
+                counters["rows_lost"] += len(lines) - done
+                counters["flushes"] += 1
+                took = self._clock() - began
+                counters["max_flush_seconds"] = max(counters["max_flush_seconds"], took)
 
     def _open(self) -> io.BufferedWriter:
         if self._handle is not None:
@@ -505,7 +511,7 @@ class TelemetryWriter:
                     with contextlib.suppress(FileNotFoundError):
                         os.replace(a, b)
         self._sync_directory()
-        self._rotations += 1
+        self._counters["rotations"] += 1
 
     def _close_handle(self) -> None:
         handle, self._handle = self._handle, None
