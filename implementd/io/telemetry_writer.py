@@ -276,14 +276,6 @@ class TelemetryWriter:
     # -- loop side --------------------------------------------------------------------------
 
     @property
-    def file(self) -> Path:
-        return self._file
-
-    @property
-    def flush_interval(self) -> float:
-        return self._flush_interval
-
-    @property
     def stats(self) -> TelemetryWriterStats:
         return TelemetryWriterStats(
             file=str(self._file),
