@@ -363,10 +363,6 @@ class CanLink:
     # -- state -------------------------------------------------------------------------------
 
     @property
-    def settings(self) -> CanSettings:
-        return self._settings
-
-    @property
     def is_open(self) -> bool:
         """A bus is allocated (it may have failed; see :attr:`failed`)."""
         return self._bus is not None
