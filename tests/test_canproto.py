@@ -379,8 +379,9 @@ def test_status_out_of_range_and_bad_enum(
     proto.encode_status(y_t=hi / 1000.0, **kwargs)
     with pytest.raises(CanEncodeError, match="Y_T"):
         proto.encode_status(y_t=hi / 1000.0 + 0.01, **kwargs)
+    bare_int: Any = 7  # not a ControllerMode: what the test is about, so typed as Any
     with pytest.raises(CanEncodeError):
-        proto.encode_status(y_t=0.0, **(kwargs | {"mode": 7}))  # a bare int, not a ControllerMode
+        proto.encode_status(y_t=0.0, **(kwargs | {"mode": bare_int}))
 
 
 def _rx_one(proto: CanProtocol, node: Node, msg: can.Message) -> object:

@@ -46,7 +46,8 @@ def _last_outside(law: LawName, gains: Gains, ts: float, band: float = 0.05) -> 
     kp, kd = gains.classical.kp, gains.classical.kd
 
     def tool(y: np.ndarray, th: np.ndarray) -> np.ndarray:
-        return y + ts * th + TY
+        offset: np.ndarray = y + ts * th + TY
+        return offset
 
     def rhs(_: float, state: np.ndarray) -> list[float]:
         y, th = state

@@ -246,7 +246,8 @@ def test_lateral_and_angular_invariant_under_rigid_motion(
 
 
 def _noisy(points: FloatArray, seed: int) -> FloatArray:
-    return points + np.random.default_rng(seed).normal(0.0, 0.02, points.shape)
+    noisy: FloatArray = points + np.random.default_rng(seed).normal(0.0, 0.02, points.shape)
+    return noisy
 
 
 def _raw_fd_curvature(points: FloatArray, spacing: float = 0.1) -> FloatArray:
