@@ -22,7 +22,7 @@ import math
 import socket
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import Any, TextIO
@@ -222,6 +222,17 @@ def _geometry_request(args: argparse.Namespace) -> dict[str, object]:
 # Client
 
 
+def _connect_failure(path: str, err: OSError) -> str:
+    """The one-line reason a connect to the control socket at *path* failed, with a hint."""
+    if isinstance(err, FileNotFoundError):
+        return f"no daemon socket at {path} (is implementd running?)"
+    if isinstance(err, ConnectionRefusedError):
+        return f"connection refused on {path} (daemon not running?)"
+    if isinstance(err, PermissionError):
+        return f"permission denied on {path} (are you in the daemon's group?)"
+    return f"cannot connect to {path}: {err.strerror or err}"
+
+
 class ControlClient:
     """A blocking client: one connection, requests answered in order."""
 
@@ -233,26 +244,9 @@ class ControlClient:
         sock.settimeout(timeout)
         try:
             sock.connect(self.path)
-        except FileNotFoundError as err:
-            sock.close()
-            raise CtlError(
-                f"no daemon socket at {self.path} (is implementd running?)", UNREACHABLE
-            ) from err
-        except ConnectionRefusedError as err:
-            sock.close()
-            raise CtlError(
-                f"connection refused on {self.path} (daemon not running?)", UNREACHABLE
-            ) from err
-        except PermissionError as err:
-            sock.close()
-            raise CtlError(
-                f"permission denied on {self.path} (are you in the daemon's group?)", UNREACHABLE
-            ) from err
         except OSError as err:
             sock.close()
-            raise CtlError(
-                f"cannot connect to {self.path}: {err.strerror or err}", UNREACHABLE
-            ) from err
+            raise CtlError(_connect_failure(self.path, err), UNREACHABLE) from err
         self._sock = sock
 
     def __enter__(self) -> ControlClient:
@@ -357,6 +351,12 @@ def _gains_text(gains: Mapping[str, Any]) -> str:
     )
 
 
+def _change(change: object, text: Callable[[Any], str] = str) -> str:
+    """A reply's ``{"old": ..., "new": ...}`` as ``old -> new``, each side shown by *text*."""
+    sides = _dict(change)
+    return f"{text(sides.get('old'))} -> {text(sides.get('new'))}"
+
+
 def _faults_lines(faults: object) -> list[str]:
     items = faults if isinstance(faults, list) else []
     if not items:
@@ -423,19 +423,15 @@ def format_reply(command: str, reply: Mapping[str, Any]) -> str:
     if command in ("engage", "disengage"):
         lines.append(f"mode: {reply.get('mode', '?')}")
     elif command == "law":
-        law = _dict(reply.get("law"))
-        lines.append(
-            f"law: {law.get('old')} -> {law.get('new')} (regulates {reply.get('regulates')})"
-        )
+        lines.append(f"law: {_change(reply.get('law'))} (regulates {reply.get('regulates')})")
         lines.append(f"  {reply.get('effect', '')}")
     elif command == "slip":
-        slip = _dict(reply.get("slip"))
 
         def word(value: object) -> str:
             return "on" if value is True else "off" if value is False else "?"
 
         lines.append(
-            f"slip compensation: {word(slip.get('old'))} -> {word(slip.get('new'))} "
+            f"slip compensation: {_change(reply.get('slip'), word)} "
             "(plain laws until the sliding observer converges)"
         )
     elif command == "gains":
@@ -443,16 +439,11 @@ def format_reply(command: str, reply: Mapping[str, Any]) -> str:
         lines.append(f"gains: {_gains_text(_dict(gains.get('old')))}")
         lines.append(f"    -> {_gains_text(_dict(gains.get('new')))}")
         settling = _dict(reply.get("settling_distance"))
-        lines.append(
-            f"  5 % settling distance ({settling.get('law')}): "
-            f"{_num(settling.get('old'), '.1f', 'm')} -> {_num(settling.get('new'), '.1f', 'm')}"
-        )
+        metres = _change(settling, lambda value: _num(value, ".1f", "m"))
+        lines.append(f"  5 % settling distance ({settling.get('law')}): {metres}")
     elif command == "geometry":
-        geometry = _dict(reply.get("geometry"))
-        lines.append(
-            f"implement: {_geometry_text(_dict(geometry.get('old')))} -> "
-            f"{_geometry_text(_dict(geometry.get('new')))}"
-        )
+        implement = _change(reply.get("geometry"), lambda side: _geometry_text(_dict(side)))
+        lines.append(f"implement: {implement}")
         h5 = reply.get("h5")
         lines.append(f"  {_dict(h5).get('message')}" if h5 else "  H5: no path loaded")
         tool = reply.get("tool_error")
