@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import ClassVar
+from typing import ClassVar, TypedDict
 
 from implementd.core.estimation import LeverArm
 from implementd.core.geometry import ImplementGeometry
@@ -232,15 +232,7 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
 
     vt = root.table("vehicle")
     # the DBC's STEER_ANGLE_REQ range is +-40 deg: a larger limit could not be sent
-    wheelbase, max_angle, max_rate = read_steering(vt, max_angle_deg=40.0)
-    vehicle = VehicleConfig(
-        wheelbase=wheelbase,
-        max_steering_angle=max_angle,
-        max_steering_rate=max_rate,
-        antenna=LeverArm(
-            *(vt.numbers("antenna", length=3, unit="m") if "antenna" in vt else (0.6, 0.0, 1.5))
-        ),
-    )
+    vehicle = VehicleConfig(**read_steering(vt, max_angle_deg=40.0), antenna=read_antenna(vt))
     if any(
         abs(value) > 20.0 for value in (vehicle.antenna.x, vehicle.antenna.y, vehicle.antenna.z)
     ):
@@ -344,16 +336,34 @@ def _law(table: Table) -> LawName:
     return LawName(name)
 
 
-def read_steering(vt: Table, *, max_angle_deg: float) -> tuple[float, float, float]:
+class SteeringKeys(TypedDict):
+    """What :func:`read_steering` reads, named as the vehicle models' fields."""
+
+    wheelbase: float  # m
+    max_steering_angle: float  # rad
+    max_steering_rate: float  # rad/s
+
+
+def read_steering(vt: Table, *, max_angle_deg: float) -> SteeringKeys:
     """``[vehicle]`` keys the daemon's configuration and scenarios share: wheelbase (m),
-    max_steering_deg (at most ``max_angle_deg``) and max_steering_rate_deg_s, returned as
-    (wheelbase, max angle in rad, max rate in rad/s)."""
-    return (
-        vt.number("wheelbase", 1.2, within=ControlGeometry.RANGES["wheelbase"]),
-        math.radians(vt.number("max_steering_deg", 30.0, low=1.0, high=max_angle_deg, unit="deg")),
-        math.radians(
+    max_steering_deg (at most ``max_angle_deg``) and max_steering_rate_deg_s, as the keyword
+    arguments of :class:`VehicleConfig` and ``sim.vehicle.VehicleModel`` (angles in rad)."""
+    return SteeringKeys(
+        wheelbase=vt.number("wheelbase", 1.2, within=ControlGeometry.RANGES["wheelbase"]),
+        max_steering_angle=math.radians(
+            vt.number("max_steering_deg", 30.0, low=1.0, high=max_angle_deg, unit="deg")
+        ),
+        max_steering_rate=math.radians(
             vt.number("max_steering_rate_deg_s", 60.0, low=1.0, high=1000.0, unit="deg/s")
         ),
+    )
+
+
+def read_antenna(vt: Table) -> LeverArm:
+    """``[vehicle] antenna``, [x, y, z] in m from O; both the daemon and scenarios default to
+    0.6 m ahead and 1.5 m up."""
+    return LeverArm(
+        *(vt.numbers("antenna", length=3, unit="m") if "antenna" in vt else (0.6, 0.0, 1.5))
     )
 
 

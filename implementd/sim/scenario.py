@@ -31,7 +31,6 @@ from types import MappingProxyType
 
 import numpy as np
 
-from implementd.core.estimation import LeverArm
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
 from implementd.core.path import Path
@@ -40,7 +39,7 @@ from implementd.core.sliding import SlidingObserverConfig
 from implementd.core.stability import DEFAULT_MIN_DAMPING
 from implementd.core.supervisor import SupervisorThresholds, fix_qualities_at_least
 from implementd.errors import ScenarioError
-from implementd.formats.config import ControlConfig, parse_sliding, read_steering
+from implementd.formats.config import ControlConfig, parse_sliding, read_antenna, read_steering
 from implementd.formats.paths import MAX_SEGMENT_NAME
 from implementd.formats.tomlread import Table, load_toml
 from implementd.io.files import load_path
@@ -376,18 +375,15 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
     path_table.finish()
 
     vt = root.table("vehicle")
-    wheelbase, max_angle, max_rate = read_steering(vt, max_angle_deg=80.0)
     vehicle = VehicleModel(
-        wheelbase=wheelbase,
-        max_steering_angle=max_angle,
-        max_steering_rate=max_rate,
+        **read_steering(vt, max_angle_deg=80.0),
         steering_time_constant=vt.number(
             "steering_time_constant", 0.1, low=0.0, high=5.0, unit="s"
         ),
         steering_dead_time=vt.number("steering_dead_time", 0.04, low=0.0, high=2.0, unit="s"),
         side_slip=math.radians(vt.number("side_slip_deg", 0.0, low=-30.0, high=30.0, unit="deg")),
     )
-    antenna = vt.numbers("antenna", length=3, unit="m") if "antenna" in vt else [0.6, 0.0, 1.5]
+    antenna = read_antenna(vt)
     dynamics = _read_dynamics(vt, vehicle, grips)
     vt.finish()
 
@@ -402,7 +398,7 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
             st.number("encoder_noise_deg", 0.05, low=0.0, high=10.0, unit="deg")
         ),
         speed_noise=st.number("speed_noise", 0.005, low=0.0, high=5.0, unit="m/s"),
-        antenna=LeverArm(*antenna),
+        antenna=antenna,
         seed=st.integer("seed", 1, low=0, high=2**32 - 1),
     )
     gnss_latency = st.number("gnss_latency", 0.0, low=0.0, high=1.0, unit="s")
