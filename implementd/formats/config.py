@@ -417,7 +417,10 @@ def _parse_isobus(table: Table) -> IsobusSettings:
     return settings
 
 
-def _parse_control(table: Table) -> ControlConfig:
+def read_gains(table: Table) -> Gains:
+    """``[control]`` gains the daemon's configuration and scenarios share: k_y and k_theta
+    (backstepping), then kp and kd (classical), which default to the classical gains matching
+    the backstepping ones."""
     k_y = table.number("k_y", 0.21, within=Gains.RANGES["k_y"])
     k_theta = table.number("k_theta", 0.63, within=Gains.RANGES["k_theta"])
     backstepping = BacksteppingGains(k_y=k_y, k_theta=k_theta)
@@ -426,10 +429,15 @@ def _parse_control(table: Table) -> ControlConfig:
         kp=table.number("kp", matched.kp, within=Gains.RANGES["kp"]),
         kd=table.number("kd", matched.kd, within=Gains.RANGES["kd"]),
     )
+    return Gains(classical=classical, backstepping=backstepping)
+
+
+def _parse_control(table: Table) -> ControlConfig:
+    gains = read_gains(table)
     return ControlConfig(
         rate=table.number("rate", 50.0, within=ControlConfig.RANGES["rate"]),
         law=_law(table),
-        gains=Gains(classical=classical, backstepping=backstepping),
+        gains=gains,
         tool_error=ToolErrorSource(
             table.string("tool_error", "formula", choices=("formula", "exact"))
         ),

@@ -32,14 +32,20 @@ from types import MappingProxyType
 import numpy as np
 
 from implementd.core.geometry import ImplementGeometry
-from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
+from implementd.core.laws import Gains, LawName
 from implementd.core.path import Path
 from implementd.core.selection import Tightest, refusals, tightest
 from implementd.core.sliding import SlidingObserverConfig
 from implementd.core.stability import DEFAULT_MIN_DAMPING
 from implementd.core.supervisor import SupervisorThresholds, fix_qualities_at_least
 from implementd.errors import ScenarioError
-from implementd.formats.config import ControlConfig, parse_sliding, read_antenna, read_steering
+from implementd.formats.config import (
+    ControlConfig,
+    parse_sliding,
+    read_antenna,
+    read_gains,
+    read_steering,
+)
 from implementd.formats.paths import MAX_SEGMENT_NAME
 from implementd.formats.tomlread import Table, load_toml
 from implementd.io.files import load_path
@@ -410,14 +416,7 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
     ct = root.table("control")
     speed = ct.number("speed", 0.75, low=0.05, high=15.0, unit="m/s")
     control_rate = ct.number("rate", 50.0, within=ControlConfig.RANGES["rate"])
-    k_y = ct.number("k_y", 0.21, within=Gains.RANGES["k_y"])
-    k_theta = ct.number("k_theta", 0.63, within=Gains.RANGES["k_theta"])
-    backstepping = BacksteppingGains(k_y=k_y, k_theta=k_theta)
-    matched = ClassicalGains.matching(backstepping)
-    classical = ClassicalGains(
-        kp=ct.number("kp", matched.kp, within=Gains.RANGES["kp"]),
-        kd=ct.number("kd", matched.kd, within=Gains.RANGES["kd"]),
-    )
+    gains = read_gains(ct)
     tool_error = ct.string("tool_error", "formula", choices=("formula", "exact"))
     duration_limit = ct.number("duration_limit", 3600.0, low=1.0, high=86400.0, unit="s")
     end_margin = ct.number("end_margin", 1.0, low=0.0, high=100.0, unit="m")
@@ -453,7 +452,7 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
         sensors=sensors,
         speed=speed,
         control_rate=control_rate,
-        gains=Gains(classical=classical, backstepping=backstepping),
+        gains=gains,
         tool_error=tool_error,
         runs=tuple(runs),
         start=start,
