@@ -31,16 +31,21 @@ from types import MappingProxyType
 
 import numpy as np
 
-from implementd.core.estimation import LeverArm
 from implementd.core.geometry import ImplementGeometry
-from implementd.core.laws import BacksteppingGains, ClassicalGains, Gains, LawName
+from implementd.core.laws import Gains, LawName
 from implementd.core.path import Path
 from implementd.core.selection import Tightest, refusals, tightest
 from implementd.core.sliding import SlidingObserverConfig
 from implementd.core.stability import DEFAULT_MIN_DAMPING
 from implementd.core.supervisor import SupervisorThresholds, fix_qualities_at_least
 from implementd.errors import ScenarioError
-from implementd.formats.config import ControlConfig, parse_sliding, read_steering
+from implementd.formats.config import (
+    ControlConfig,
+    parse_sliding,
+    read_antenna,
+    read_gains,
+    read_steering,
+)
 from implementd.formats.paths import MAX_SEGMENT_NAME
 from implementd.formats.tomlread import Table, load_toml
 from implementd.io.files import load_path
@@ -376,18 +381,15 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
     path_table.finish()
 
     vt = root.table("vehicle")
-    wheelbase, max_angle, max_rate = read_steering(vt, max_angle_deg=80.0)
     vehicle = VehicleModel(
-        wheelbase=wheelbase,
-        max_steering_angle=max_angle,
-        max_steering_rate=max_rate,
+        **read_steering(vt, max_angle_deg=80.0),
         steering_time_constant=vt.number(
             "steering_time_constant", 0.1, low=0.0, high=5.0, unit="s"
         ),
         steering_dead_time=vt.number("steering_dead_time", 0.04, low=0.0, high=2.0, unit="s"),
         side_slip=math.radians(vt.number("side_slip_deg", 0.0, low=-30.0, high=30.0, unit="deg")),
     )
-    antenna = vt.numbers("antenna", length=3, unit="m") if "antenna" in vt else [0.6, 0.0, 1.5]
+    antenna = read_antenna(vt)
     dynamics = _read_dynamics(vt, vehicle, grips)
     vt.finish()
 
@@ -402,7 +404,7 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
             st.number("encoder_noise_deg", 0.05, low=0.0, high=10.0, unit="deg")
         ),
         speed_noise=st.number("speed_noise", 0.005, low=0.0, high=5.0, unit="m/s"),
-        antenna=LeverArm(*antenna),
+        antenna=antenna,
         seed=st.integer("seed", 1, low=0, high=2**32 - 1),
     )
     gnss_latency = st.number("gnss_latency", 0.0, low=0.0, high=1.0, unit="s")
@@ -414,14 +416,7 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
     ct = root.table("control")
     speed = ct.number("speed", 0.75, low=0.05, high=15.0, unit="m/s")
     control_rate = ct.number("rate", 50.0, within=ControlConfig.RANGES["rate"])
-    k_y = ct.number("k_y", 0.21, within=Gains.RANGES["k_y"])
-    k_theta = ct.number("k_theta", 0.63, within=Gains.RANGES["k_theta"])
-    backstepping = BacksteppingGains(k_y=k_y, k_theta=k_theta)
-    matched = ClassicalGains.matching(backstepping)
-    classical = ClassicalGains(
-        kp=ct.number("kp", matched.kp, within=Gains.RANGES["kp"]),
-        kd=ct.number("kd", matched.kd, within=Gains.RANGES["kd"]),
-    )
+    gains = read_gains(ct)
     tool_error = ct.string("tool_error", "formula", choices=("formula", "exact"))
     duration_limit = ct.number("duration_limit", 3600.0, low=1.0, high=86400.0, unit="s")
     end_margin = ct.number("end_margin", 1.0, low=0.0, high=100.0, unit="m")
@@ -457,7 +452,7 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
         sensors=sensors,
         speed=speed,
         control_rate=control_rate,
-        gains=Gains(classical=classical, backstepping=backstepping),
+        gains=gains,
         tool_error=tool_error,
         runs=tuple(runs),
         start=start,
