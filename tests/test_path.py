@@ -624,6 +624,8 @@ def test_path_is_immutable() -> None:
         path.name = "x"  # type: ignore[misc]  # read-only on purpose
     with pytest.raises(AttributeError):
         path._length = 3.0
+    with pytest.raises(AttributeError):
+        del path.length
 
 
 def test_evaluation_at_s() -> None:

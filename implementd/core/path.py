@@ -447,48 +447,60 @@ def _smooth(
 class Path:
     """An immutable stored path (see the module docstring). Build it with the classmethods."""
 
+    # The public attributes are read-only: ``__setattr__`` refuses every write once the
+    # path is built, and ``Final`` tells the type checker so (the vertex arrays are also
+    # flagged non-writeable).
     __slots__ = (
-        "_datum",
-        "_extend",
         "_inv_h",
-        "_length",
-        "_max_abs_curvature",
-        "_name",
-        "_named",
         "_named_s",
         "_nseg",
         "_psi",
         "_reach",
-        "_s",
-        "_spacing",
         "_tab",
         "_tree",
         "_vert",
-        "_x",
-        "_y",
         "curvature",
         "curvature_rate",
+        "datum",
+        "extend",
         "heading",
+        "length",
+        "max_abs_curvature",
+        "name",
+        "named_segments",
+        "s",
+        "spacing",
+        "x",
+        "y",
     )
 
-    _datum: Datum | None
-    _extend: bool
     _inv_h: float
-    _length: float
-    _max_abs_curvature: float
-    _name: str
-    _named: tuple[tuple[float, str], ...]
     _named_s: tuple[float, ...]
     _nseg: int
     _psi: FloatArray
     _reach: float
-    _s: FloatArray
-    _spacing: float
     _tab: FloatArray
     _tree: Any
     _vert: FloatArray
-    _x: FloatArray
-    _y: FloatArray
+    length: Final[float]
+    """Arc length (m)."""
+    datum: Final[Datum | None]
+    """Origin of the local ENU frame, None for a local path without one."""
+    spacing: Final[float]
+    """Actual vertex spacing (m): the requested one adjusted to fit the length."""
+    extend: Final[bool]
+    """Whether projections continue along the end tangents (AB lines)."""
+    name: Final[str]
+    named_segments: Final[tuple[tuple[float, str], ...]]
+    """(start s, name) of each named segment, in increasing s; empty when none."""
+    max_abs_curvature: Final[float]
+    """max |c| over the vertices (1/m), for H5 checks."""
+    s: Final[FloatArray]
+    """Curvilinear abscissa of each vertex (m); read-only."""
+    x: Final[FloatArray]
+    """East coordinate of each vertex (m); read-only."""
+    y: Final[FloatArray]
+    """North coordinate of each vertex (m); read-only."""
     heading: FloatArray
     """Path heading psi_p at each vertex (rad, in (-pi, pi]); read-only."""
     curvature: FloatArray
@@ -564,29 +576,29 @@ class Path:
             a.setflags(write=False)
             return a
 
-        self._x = frozen(xa)
-        self._y = frozen(ya)
+        self.x = frozen(xa)
+        self.y = frozen(ya)
         self._psi = frozen(psi)
-        self._s = frozen(s)
+        self.s = frozen(s)
         self._tab = frozen(tab)
         self._vert = frozen(vert)
         self.heading = frozen(_wrap_array(psi.copy()))
         self.curvature = frozen(ca)
         self.curvature_rate = frozen(ra)
         self._nseg = n - 1
-        self._length = float(s[-1])
-        self._spacing = self._length / (n - 1)
-        self._inv_h = 1.0 / self._spacing
-        self._datum = datum
-        self._extend = bool(extend)
-        self._name = str(name)
+        self.length = float(s[-1])
+        self.spacing = self.length / (n - 1)
+        self._inv_h = 1.0 / self.spacing
+        self.datum = datum
+        self.extend = bool(extend)
+        self.name = str(name)
         named = tuple((float(start), str(label)) for start, label in named_segments)
         starts = tuple(start for start, _ in named)
         if any(not math.isfinite(a) for a in starts) or list(starts) != sorted(starts):
             raise PathError("named segments must start at finite, increasing s")
-        self._named = named
+        self.named_segments = named
         self._named_s = starts
-        self._max_abs_curvature = float(np.abs(ca).max())
+        self.max_abs_curvature = float(np.abs(ca).max())
         sagitta = np.abs(arcs.k) * arcs.half**2
         self._reach = float((arcs.half + sagitta).max()) + 1e-9
         from scipy.spatial import cKDTree
@@ -703,12 +715,12 @@ class Path:
             pts, datum=datum, spacing=spacing, smoothing_length=0.0, extend=True, name=name
         )
 
-    # ---- properties --------------------------------------------------------------------------
+    # ---- representation, pickling, immutability, names ---------------------------------------
 
     def __repr__(self) -> str:
         return (
-            f"Path(name={self._name!r}, length={self._length:.2f} m, vertices={self._nseg + 1},"
-            f" extend={self._extend})"
+            f"Path(name={self.name!r}, length={self.length:.2f} m, vertices={self._nseg + 1},"
+            f" extend={self.extend})"
         )
 
     def __reduce__(self) -> tuple[Any, ...]:
@@ -716,15 +728,15 @@ class Path:
         return (
             _rebuild,
             (
-                self._x,
-                self._y,
+                self.x,
+                self.y,
                 self._psi,
                 self.curvature,
                 self.curvature_rate,
-                self._datum,
-                self._extend,
-                self._name,
-                self._named,
+                self.datum,
+                self.extend,
+                self.name,
+                self.named_segments,
             ),
         )
 
@@ -733,34 +745,8 @@ class Path:
             raise AttributeError(f"Path is immutable (cannot set {name!r})")
         object.__setattr__(self, name, value)
 
-    @property
-    def length(self) -> float:
-        """Arc length (m)."""
-        return self._length
-
-    @property
-    def datum(self) -> Datum | None:
-        """Origin of the local ENU frame, None for a local path without one."""
-        return self._datum
-
-    @property
-    def spacing(self) -> float:
-        """Actual vertex spacing (m): the requested one adjusted to fit the length."""
-        return self._spacing
-
-    @property
-    def extend(self) -> bool:
-        """Whether projections continue along the end tangents (AB lines)."""
-        return self._extend
-
-    @property
-    def name(self) -> str:
-        return self._name
-
-    @property
-    def named_segments(self) -> tuple[tuple[float, str], ...]:
-        """(start s, name) of each named segment, in increasing s; empty when none."""
-        return self._named
+    def __delattr__(self, name: str) -> None:
+        raise AttributeError(f"Path is immutable (cannot delete {name!r})")
 
     def segment_name_at(self, s: float) -> str | None:
         """The name of the segment at ``s`` (the last one past the end); None when the path
@@ -769,33 +755,13 @@ class Path:
         if not starts:
             return None
         i = bisect.bisect_right(starts, s) - 1
-        return (self._named[i][1] or None) if i >= 0 else None
-
-    @property
-    def max_abs_curvature(self) -> float:
-        """max |c| over the vertices (1/m), for H5 checks."""
-        return self._max_abs_curvature
-
-    @property
-    def s(self) -> FloatArray:
-        """Curvilinear abscissa of each vertex (m); read-only."""
-        return self._s
-
-    @property
-    def x(self) -> FloatArray:
-        """East coordinate of each vertex (m); read-only."""
-        return self._x
-
-    @property
-    def y(self) -> FloatArray:
-        """North coordinate of each vertex (m); read-only."""
-        return self._y
+        return (self.named_segments[i][1] or None) if i >= 0 else None
 
     # ---- evaluation at s ---------------------------------------------------------------------
 
     def _segment_of(self, s: float) -> int:
         i = min(max(int(s * self._inv_h), 0), self._nseg - 1)
-        sv = self._s
+        sv = self.s
         while i > 0 and s < sv[i]:
             i -= 1
         while i < self._nseg - 1 and s >= sv[i + 1]:
@@ -811,13 +777,13 @@ class Path:
     def point_at(self, s: float) -> tuple[float, float]:
         """Point (x, y) at abscissa s; clamped to the ends, or along the end tangent if extended."""
         s = self._check_s(s)
-        if s <= 0.0 or s >= self._length:
+        if s <= 0.0 or s >= self.length:
             end = 0 if s <= 0.0 else self._nseg
-            beyond = s - float(self._s[end]) if self._extend else 0.0
+            beyond = s - float(self.s[end]) if self.extend else 0.0
             psi = float(self._psi[end])
             return (
-                float(self._x[end]) + beyond * math.cos(psi),
-                float(self._y[end]) + beyond * math.sin(psi),
+                float(self.x[end]) + beyond * math.cos(psi),
+                float(self.y[end]) + beyond * math.sin(psi),
             )
         i = self._segment_of(s)
         mx, my, cx, cy, _half, k, _cosh, lam, s0 = self._tab[i, :9].tolist()
@@ -828,8 +794,8 @@ class Path:
         return mx + u * cx - v * cy, my + u * cy + v * cx
 
     def _interp(self, s: float, value: int, rate: int, end_col: int) -> float:
-        if s <= 0.0 or s >= self._length:
-            if self._extend and end_col != 2 and (s < 0.0 or s > self._length):
+        if s <= 0.0 or s >= self.length:
+            if self.extend and end_col != 2 and (s < 0.0 or s > self.length):
                 return 0.0
             return float(self._vert[0 if s <= 0.0 else self._nseg, end_col])
         i = self._segment_of(s)
@@ -877,7 +843,7 @@ class Path:
         if flag == 0:
             return _INTERIOR, i, t, lat
         step = flag
-        sv = self._s
+        sv = self.s
         while True:
             j = i + step
             if j < 0:
@@ -906,8 +872,8 @@ class Path:
         a heading the lowest d + weight (1 - cos theta~). Used when the walk would leave its
         window or ends more than halfway to the centre of curvature, where the nearest point
         is ill-defined."""
-        lo = int(np.searchsorted(self._s, s_lo, side="right")) - 1
-        hi = int(np.searchsorted(self._s, s_hi, side="left"))
+        lo = int(np.searchsorted(self.s, s_lo, side="right")) - 1
+        hi = int(np.searchsorted(self.s, s_hi, side="left"))
         lo = min(max(lo, 0), self._nseg - 1)
         hi = min(max(hi, lo + 1), self._nseg)
         rows = self._tab[lo:hi]
@@ -960,7 +926,7 @@ class Path:
         dist = math.hypot(dx, dy)
         seg_out = min(v, self._nseg - 1)
         if (kind == _START and along < 0.0) or (kind == _END and along > 0.0):
-            if self._extend:
+            if self.extend:
                 return abs(cross), sv + along, cross, MatchStatus.ON_PATH, psi, 0.0, 0.0, seg_out
             status = MatchStatus.BEFORE_START if kind == _START else MatchStatus.AFTER_END
             return dist, sv, cross, status, psi, c, r, seg_out
@@ -1004,7 +970,7 @@ class Path:
     ) -> tuple[float, float, float, MatchStatus, float, float, float, int] | None:
         cands: list[tuple[float, float, float, MatchStatus, float, float, float, int]] = []
         weight = _HEADING_WEIGHT * max_distance
-        if self._extend:
+        if self.extend:
             for kind in (_START, _END):
                 res = self._resolve(kind, 0, 0.0, 0.0, qx, qy)
                 if res[3] is MatchStatus.ON_PATH and res[0] <= max_distance:
