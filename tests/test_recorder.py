@@ -238,9 +238,11 @@ def test_estimated_ths_headings_are_skipped() -> None:
     gga = format_gga(latitude_deg=45.76, longitude_deg=3.11, utc_seconds=1.0).encode()
     feed.bytes_in(gga + format_ths(90.0, mode="E").encode(), 1.0)
     assert rec.stats.headings_skipped == 1
-    assert rec.stats.epochs == 0
+    before = rec.stats
+    assert before.epochs == 0
     feed.bytes_in(gga + format_ths(90.0, mode="A").encode(), 1.1)
     assert rec.stats.epochs == 1
+    assert before.epochs == 0  # stats is a copy, not the recorder's running counts
     assert len(feed.points) == 1
 
 

@@ -40,8 +40,9 @@ height (m) through :mod:`implementd.core.geodesy`, formatted for the ``lat,lon,h
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
+from typing import Final
 
 from implementd.core.estimation import EstimatorConfig, LeverArm, PoseEstimator
 from implementd.core.geodesy import Datum, enu_to_geodetic, geodetic_to_enu
@@ -98,18 +99,21 @@ class RecordedPoint:
     gap: Gap | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class RecorderStats:
-    fixes: int  # GGA fixes received
-    fixes_skipped: int  # quality not accepted
-    headings: int
-    headings_skipped: int  # THS mode other than A
-    epochs: int  # accepted (paired, good quality)
-    epochs_unpaired: int  # a position or heading without its partner
-    reversing: int  # accepted epochs not kept because O moved backwards
-    points: int
-    length: float  # m
-    gaps: int
+    """The recorder's counts. It keeps one and counts in it; :attr:`PathRecorder.stats` hands
+    out a copy."""
+
+    fixes: int = 0  # GGA fixes received
+    fixes_skipped: int = 0  # quality not accepted
+    headings: int = 0
+    headings_skipped: int = 0  # THS mode other than A
+    epochs: int = 0  # accepted (paired, good quality)
+    epochs_unpaired: int = 0  # a position or heading without its partner (the estimator's)
+    reversing: int = 0  # accepted epochs not kept because O moved backwards
+    points: int = 0
+    length: float = 0.0  # m
+    gaps: int = 0
 
 
 def format_point(point: RecordedPoint) -> str:
@@ -145,8 +149,8 @@ class PathRecorder:
         if not fix_qualities:
             raise ConfigError("record.fix_qualities", "must accept at least one GGA quality")
         self._implement = implement
-        self._point = RecordPoint(point)
-        self._spacing = float(spacing)
+        self.point: Final = RecordPoint(point)
+        self.spacing: Final = float(spacing)
         self._qualities = frozenset(int(q) for q in fix_qualities)
         self._gap_time = float(gap_time)
         self._lever_arm = lever_arm
@@ -166,15 +170,7 @@ class PathRecorder:
         self._last_epoch: tuple[float, float, float] | None = None  # x, y, valid_at
         self._fixes_since_epoch = 0
         self._pending_gap: Gap | None = None
-        self._fixes = 0
-        self._fixes_skipped = 0
-        self._headings = 0
-        self._headings_skipped = 0
-        self._epochs = 0
-        self._reversing = 0
-        self._points = 0
-        self._length = 0.0
-        self._gaps = 0
+        self._stats = RecorderStats()
 
     # -- properties -----------------------------------------------------------------------------
 
@@ -184,28 +180,11 @@ class PathRecorder:
         return self._datum
 
     @property
-    def point(self) -> RecordPoint:
-        return self._point
-
-    @property
-    def spacing(self) -> float:
-        return self._spacing
-
-    @property
     def stats(self) -> RecorderStats:
+        """A copy of the counts so far."""
         estimator = self._estimator
-        return RecorderStats(
-            fixes=self._fixes,
-            fixes_skipped=self._fixes_skipped,
-            headings=self._headings,
-            headings_skipped=self._headings_skipped,
-            epochs=self._epochs,
-            epochs_unpaired=estimator.positions_unpaired + estimator.headings_unpaired,
-            reversing=self._reversing,
-            points=self._points,
-            length=self._length,
-            gaps=self._gaps,
-        )
+        unpaired = estimator.positions_unpaired + estimator.headings_unpaired
+        return replace(self._stats, epochs_unpaired=unpaired)
 
     # -- inputs ---------------------------------------------------------------------------------
 
@@ -219,10 +198,10 @@ class PathRecorder:
         return None
 
     def on_fix(self, fix: GgaFix) -> None:
-        self._fixes += 1
+        self._stats.fixes += 1
         self._fixes_since_epoch += 1
         if int(fix.quality) not in self._qualities:
-            self._fixes_skipped += 1
+            self._stats.fixes_skipped += 1
             self._estimator.invalidate()  # its heading must not pair with an older position
             return
         height = _fix_height(fix)
@@ -237,17 +216,17 @@ class PathRecorder:
         self._estimator.on_position(east, north, int(fix.quality), fix.received_at)
 
     def on_heading(self, heading: HeadingReading) -> RecordedPoint | None:
-        self._headings += 1
+        self._stats.headings += 1
         if heading.mode not in (None, "A"):
-            self._headings_skipped += 1
+            self._stats.headings_skipped += 1
             self._estimator.invalidate()
             return None
         epoch = self._estimator.on_heading(heading.yaw, heading.received_at)
         if epoch is None:
             return None
-        self._epochs += 1
+        self._stats.epochs += 1
         pose = epoch.rear_axle
-        if self._point is RecordPoint.TOOL:
+        if self.point is RecordPoint.TOOL:
             x, y = tool_point(pose.x, pose.y, pose.yaw, self._implement)
         else:
             x, y = pose.x, pose.y
@@ -258,13 +237,13 @@ class PathRecorder:
         step = 0.0
         if kept is not None and kept_o is not None:
             step = math.hypot(x - kept[0], y - kept[1])
-            if step < self._spacing:
+            if step < self.spacing:
                 return None
             forward = (pose.x - kept_o[0]) * math.cos(pose.yaw) + (pose.y - kept_o[1]) * math.sin(
                 pose.yaw
             )
             if forward <= 0.0:
-                self._reversing += 1
+                self._stats.reversing += 1
                 return None
         return self._keep(x, y, pose.x, pose.y, pose.yaw, epoch.valid_at, step)
 
@@ -279,7 +258,7 @@ class PathRecorder:
         if lost == 0 and duration <= self._gap_time:
             return
         distance = math.hypot(x - last[0], y - last[1])
-        if distance > 2.0 * self._spacing:
+        if distance > 2.0 * self.spacing:
             self._pending_gap = Gap(distance=distance, duration=duration, epochs_lost=lost)
 
     def _keep(
@@ -291,10 +270,10 @@ class PathRecorder:
         lat, lon, height = enu_to_geodetic(x, y, up, datum)
         gap, self._pending_gap = self._pending_gap, None
         if gap is not None:
-            self._gaps += 1
-        self._length += step
+            self._stats.gaps += 1
+        self._stats.length += step
         point = RecordedPoint(
-            index=self._points,
+            index=self._stats.points,
             east=x,
             north=y,
             up=up,
@@ -303,10 +282,10 @@ class PathRecorder:
             height_m=height,
             yaw=yaw,
             at=at,
-            distance=self._length,
+            distance=self._stats.length,
             gap=gap,
         )
-        self._points += 1
+        self._stats.points += 1
         self._kept = (x, y)
         self._kept_o = (ox, oy)
         return point
