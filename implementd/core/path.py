@@ -1090,21 +1090,17 @@ def _check_query(x: float, y: float, heading: float | None) -> tuple[float, floa
 class PathTracker:
     """Follows a moving point along a path with an amortised O(1) local search (sans-IO)."""
 
-    __slots__ = ("_capture", "_last", "_margin", "_path", "_qx", "_qy")
+    __slots__ = ("_capture", "_last", "_margin", "_qx", "_qy", "path")
 
     def __init__(
         self, path: Path, *, capture_distance: float = 5.0, search_margin: float = 1.0
     ) -> None:
-        self._path = path
+        self.path: Final = path
         self._capture = _positive(capture_distance, "capture_distance")
         self._margin = _positive(search_margin, "search_margin", allow_zero=True)
         self._last: PathMatch | None = None
         self._qx = 0.0
         self._qy = 0.0
-
-    @property
-    def path(self) -> Path:
-        return self._path
 
     @property
     def last(self) -> PathMatch | None:
@@ -1119,7 +1115,7 @@ class PathTracker:
         """Project (x, y) (ENU m) with an optional heading (yaw, rad); None when nothing is
         within capture_distance (the tracker then relocalises on the next call)."""
         qx, qy, hd = _check_query(x, y, heading)
-        path = self._path
+        path = self.path
         last = self._last
         match: PathMatch | None = None
         if last is not None:

@@ -1363,14 +1363,10 @@ class DbcVehicle:
     def __init__(self, protocol: CanProtocol, *, status_rate: float | None = 10.0) -> None:
         self.protocol = protocol
         self.receiver = CanReceiver(protocol, node=Node.IMPLEMENTD)
-        self._status_period = None if status_rate is None else 1.0 / status_rate
+        self.status_period: Final = None if status_rate is None else 1.0 / status_rate
         self._tracks = self.receiver._tracks
         self._setpoint_counter = 0
         self._status_counter = 0
-
-    @property
-    def status_period(self) -> float | None:
-        return self._status_period
 
     @property
     def rejections(self) -> Mapping[str, int]:

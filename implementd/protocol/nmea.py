@@ -717,7 +717,7 @@ class NmeaReceiver:
     lines that were a ``$`` then a NUL byte: every line of UTF-16 text, :data:`UTF16_HINT`).
     """
 
-    __slots__ = ("_buf", "_counts", "_last_rejected", "_max", "_state")
+    __slots__ = ("_buf", "_counts", "_last_rejected", "_state", "max_line_length")
 
     def __init__(self, *, max_line_length: int = DEFAULT_MAX_LINE_LENGTH) -> None:
         if isinstance(max_line_length, bool) or not isinstance(max_line_length, int):
@@ -726,7 +726,7 @@ class NmeaReceiver:
             raise NmeaFormatError(
                 f"max_line_length must be >= {_MIN_LINE_LENGTH}, got {max_line_length}"
             )
-        self._max = max_line_length
+        self.max_line_length: Final = max_line_length
         self._state = _HUNT
         self._buf = bytearray()
         self._counts: dict[str, int] = {f"accepted.{k}": 0 for k in _ACCEPTED_KEYS}
@@ -735,10 +735,6 @@ class NmeaReceiver:
         self._counts["bytes_discarded"] = 0
         self._counts["nul_after_dollar"] = 0
         self._last_rejected: Rejected | None = None
-
-    @property
-    def max_line_length(self) -> int:
-        return self._max
 
     @property
     def last_rejected(self) -> Rejected | None:
@@ -771,9 +767,14 @@ class NmeaReceiver:
             elif self._state == _LINE_STATE:
                 match = _STOP.search(data, pos)
                 end = n if match is None else match.start()
-                if len(buf) + (end - pos) > self._max:
+                if len(buf) + (end - pos) > self.max_line_length:
                     self._reject(
-                        Rejected(RejectReason.TOO_LONG, f"over {self._max} chars", "", received_at)
+                        Rejected(
+                            RejectReason.TOO_LONG,
+                            f"over {self.max_line_length} chars",
+                            "",
+                            received_at,
+                        )
                     )
                     self._counts["bytes_discarded"] += len(buf)
                     buf.clear()

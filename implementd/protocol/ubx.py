@@ -262,7 +262,7 @@ class UbxFramer:
     ``stats``: ``frames``, ``rejected.<BAD_CHECKSUM|TOO_LONG|TRUNCATED>``, ``bytes_discarded``.
     """
 
-    __slots__ = ("_buf", "_counts", "_max", "_need", "_replay", "_state")
+    __slots__ = ("_buf", "_counts", "_need", "_replay", "_state", "max_payload")
 
     def __init__(self, *, max_payload: int = DEFAULT_MAX_PAYLOAD) -> None:
         if isinstance(max_payload, bool) or not isinstance(max_payload, int):
@@ -271,7 +271,7 @@ class UbxFramer:
             raise UbxFormatError(
                 f"max_payload must be {_MIN_MAX_PAYLOAD}..{_MAX_MAX_PAYLOAD}, got {max_payload}"
             )
-        self._max = max_payload
+        self.max_payload: Final = max_payload
         self._state = _HUNT
         self._buf = bytearray()
         self._need = 0  # total frame length once the header is in
@@ -283,10 +283,6 @@ class UbxFramer:
             "rejected.TRUNCATED": 0,
             "bytes_discarded": 0,
         }
-
-    @property
-    def max_payload(self) -> int:
-        return self._max
 
     @property
     def stats(self) -> Mapping[str, int]:
@@ -364,7 +360,7 @@ class UbxFramer:
                 pos += take
                 if len(buf) == _HEADER_LEN:
                     length = buf[4] | (buf[5] << 8)
-                    if length > self._max:
+                    if length > self.max_payload:
                         self._fail("TOO_LONG")
                         return pos
                     self._need = _HEADER_LEN + length + 2
