@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum, IntEnum, StrEnum
 from pathlib import Path
 from types import MappingProxyType
@@ -1163,34 +1163,22 @@ class SourceStatus:
         return Freshness.OK
 
 
+@dataclass(slots=True)
 class _Track:
     """Mutable per-message receive state (private to one CanReceiver)."""
 
-    __slots__ = (
-        "accepted",
-        "counter",
-        "gaps",
-        "last_accepted_at",
-        "last_fresh_at",
-        "last_heard_at",
-        "last_invalid_at",
-        "last_outcome",
-        "lost",
-        "rejected",
-        "resync_after",
-        "resyncs",
-    )
-
-    def __init__(self, resync_after: float) -> None:
-        self.resync_after = resync_after
-        self.counter: int | None = None
-        self.last_heard_at = -math.inf
-        self.last_fresh_at: float | None = None
-        self.last_accepted_at: float | None = None
-        self.last_invalid_at: float | None = None
-        self.last_outcome: RejectReason | None = None
-        self.accepted = self.gaps = self.lost = self.resyncs = 0
-        self.rejected: dict[RejectReason, int] = {}
+    resync_after: float
+    counter: int | None = None
+    last_heard_at: float = -math.inf
+    last_fresh_at: float | None = None
+    last_accepted_at: float | None = None
+    last_invalid_at: float | None = None
+    last_outcome: RejectReason | None = None
+    accepted: int = 0
+    gaps: int = 0
+    lost: int = 0
+    resyncs: int = 0
+    rejected: dict[RejectReason, int] = field(default_factory=dict)
 
 
 class CanReceiver:
