@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum, IntEnum, StrEnum
 from pathlib import Path
 from types import MappingProxyType
@@ -1163,34 +1163,22 @@ class SourceStatus:
         return Freshness.OK
 
 
+@dataclass(slots=True)
 class _Track:
     """Mutable per-message receive state (private to one CanReceiver)."""
 
-    __slots__ = (
-        "accepted",
-        "counter",
-        "gaps",
-        "last_accepted_at",
-        "last_fresh_at",
-        "last_heard_at",
-        "last_invalid_at",
-        "last_outcome",
-        "lost",
-        "rejected",
-        "resync_after",
-        "resyncs",
-    )
-
-    def __init__(self, resync_after: float) -> None:
-        self.resync_after = resync_after
-        self.counter: int | None = None
-        self.last_heard_at = -math.inf
-        self.last_fresh_at: float | None = None
-        self.last_accepted_at: float | None = None
-        self.last_invalid_at: float | None = None
-        self.last_outcome: RejectReason | None = None
-        self.accepted = self.gaps = self.lost = self.resyncs = 0
-        self.rejected: dict[RejectReason, int] = {}
+    resync_after: float
+    counter: int | None = None
+    last_heard_at: float = -math.inf
+    last_fresh_at: float | None = None
+    last_accepted_at: float | None = None
+    last_invalid_at: float | None = None
+    last_outcome: RejectReason | None = None
+    accepted: int = 0
+    gaps: int = 0
+    lost: int = 0
+    resyncs: int = 0
+    rejected: dict[RejectReason, int] = field(default_factory=dict)
 
 
 class CanReceiver:
@@ -1363,14 +1351,10 @@ class DbcVehicle:
     def __init__(self, protocol: CanProtocol, *, status_rate: float | None = 10.0) -> None:
         self.protocol = protocol
         self.receiver = CanReceiver(protocol, node=Node.IMPLEMENTD)
-        self._status_period = None if status_rate is None else 1.0 / status_rate
+        self.status_period: Final = None if status_rate is None else 1.0 / status_rate
         self._tracks = self.receiver._tracks
         self._setpoint_counter = 0
         self._status_counter = 0
-
-    @property
-    def status_period(self) -> float | None:
-        return self._status_period
 
     @property
     def rejections(self) -> Mapping[str, int]:
