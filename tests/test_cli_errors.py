@@ -508,6 +508,63 @@ def test_an_empty_path_file_key_is_a_config_error_not_a_directory(
     )
 
 
+def start_daemon_expecting_a_refusal(config: Path) -> tuple[int | None, str]:
+    """``implementd run --config`` in a child process: (exit status, its one stderr line), or
+    (None, what it logged) when it started instead of refusing (stopped after 5 s)."""
+    child = subprocess.Popen(
+        [sys.executable, "-m", "implementd.cli", "run", "--config", str(config)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        cwd=REPO,
+    )
+    try:
+        # a refusal comes after the imports (seconds on a loaded machine); a daemon that started
+        # logs daemon_started, then runs until stopped
+        _, err = child.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        child.send_signal(signal.SIGTERM)
+        _, err = child.communicate(timeout=30)
+        return None, err.decode(errors="replace")
+    text = err.decode(errors="replace")
+    return child.returncode, one_error_line(text)
+
+
+def test_an_empty_telemetry_file_key_is_a_config_error_not_the_config_directory(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``file = ""`` resolved to the configuration's own directory: check-config FAILed it as
+    "is a directory", and ``implementd run`` rotated that directory away (renamed it
+    ``<dir>.1``) to write its telemetry in its place."""
+    config = write_config(tmp_path, '[telemetry]\nfile = ""')
+    expected = (
+        "implementd: error: telemetry.file: is empty: leave the key out to write no telemetry"
+    )
+    code, stdout, err = run_main(["check-config", str(config)], capsys)
+    assert (code, stdout) == (2, "")
+    assert one_error_line(err) == expected
+    assert start_daemon_expecting_a_refusal(config) == (2, expected)
+    assert config.exists()
+    assert not tmp_path.with_name(tmp_path.name + ".1").exists()
+
+
+def test_run_refuses_a_telemetry_or_state_file_that_is_a_directory_before_opening_anything(
+    tmp_path: Path,
+) -> None:
+    """The daemon's telemetry rotation renamed such a directory (``<dir>`` -> ``<dir>.1``)."""
+    folder = tmp_path / "kept"
+    folder.mkdir()
+    (folder / "inside").write_text("x", encoding="utf-8")
+    for table in ("telemetry", "state"):
+        config = write_config(tmp_path, f'[{table}]\nfile = "{folder}"')
+        assert start_daemon_expecting_a_refusal(config) == (
+            2,
+            f"implementd: error: {table}.file: {folder}: is a directory, not a file",
+        )
+        assert (folder / "inside").read_text(encoding="utf-8") == "x"
+        assert not folder.with_name("kept.1").exists()
+
+
 def test_an_empty_scenario_path_file_is_named_not_taken_for_its_directory(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -583,6 +640,18 @@ def test_check_config_fails_a_state_file_below_a_regular_file(
     assert about == {
         "state.file": f"FAIL {plain}/state.json: {plain} is a file, not a directory"
     }  # and only there: no WARN "state ... [Errno 20] Not a directory" besides
+
+
+def test_check_config_fails_a_state_file_that_is_a_directory_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "state-dir"
+    folder.mkdir()
+    code, checks, _ = check_config(tmp_path, f'[state]\nfile = "{folder}"', capsys)
+    assert code == 1
+    about = {name: line for name, line in checks.items() if str(folder) in line}
+    assert about == {"state.file": f"FAIL {folder}: is a directory, not a file"}
+    # and only there: no WARN "state ... cannot be read: [Errno 21] Is a directory" besides
 
 
 # ---- record -----------------------------------------------------------------------------------

@@ -199,8 +199,8 @@ def _check_state(config: DaemonConfig, checks: list[Check], turn: Tightest | Non
     except FileNotFoundError:
         checks.append(Check("state", Status.OK, f"{file}: none saved yet"))
         return
-    except NotADirectoryError:  # an ancestor is a file: the state.file check FAILs it, once
-        return
+    except (NotADirectoryError, IsADirectoryError):
+        return  # an ancestor is a file, or it is a directory: the state.file check FAILs it, once
     except OSError as err:
         checks.append(Check("state", Status.WARN, f"{file}: cannot be read: {err}"))
         return

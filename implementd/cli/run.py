@@ -6,13 +6,18 @@ naming it (exit 2). Then the single-instance lock (:mod:`implementd.io.instance_
 before any device is opened: a second daemon on the same control socket (or, without one, the
 same configuration file) exits 2 with one line naming the other's PID and the lock. SIGHUP is
 ignored until the daemon's loop handles it (a reload; it never stops the daemon), so one that
-arrives during start-up cannot kill it. Exit status 1 when a daemon task failed, 0 after a
-clean stop (SIGTERM, SIGINT, SIGQUIT).
+arrives during start-up cannot kill it. A telemetry or state file that names a directory fails
+the start as a configuration error (exit 2), before the lock. Exit status 1 when a daemon task
+failed, 0 after a clean stop (SIGTERM, SIGINT, SIGQUIT).
 """
 
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from implementd.formats.config import DaemonConfig
 
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -41,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     # Not the default action (terminate) while starting: the loop's handler reloads.
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
-    from implementd.formats.config import DaemonConfig, load_config
+    from implementd.formats.config import load_config
     from implementd.io.daemon import Daemon, new_event_loop
     from implementd.io.instance_lock import InstanceLock, lock_file_for
     from implementd.io.sd_notify import SdNotifier
@@ -55,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
             level.set(config.log_level or "info")
 
     apply_level(config)
+    _refuse_directories_as_files(config)
     lock = lock_file_for(config)
     with (
         InstanceLock.acquire(*lock) if lock is not None else contextlib.nullcontext(),
@@ -65,3 +71,14 @@ def run(args: argparse.Namespace) -> int:
         daemon.on_reload(apply_level)
         runner.run(daemon.run(install_signal_handlers=True))
     return 1 if daemon.failed_task is not None else 0
+
+
+def _refuse_directories_as_files(config: DaemonConfig) -> None:
+    """A telemetry or state file that names a directory fails the start (exit 2), as check-config
+    FAILs it: the telemetry rotation would rename the directory away (``dir`` -> ``dir.1``) and
+    write its rows in its place, and no state write could ever land there."""
+    from implementd.errors import ConfigError
+
+    for key, file in (("telemetry.file", config.telemetry.file), ("state.file", config.state_file)):
+        if file is not None and file.is_dir():
+            raise ConfigError(key, f"{file}: is a directory, not a file")

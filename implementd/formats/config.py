@@ -269,6 +269,9 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
     st.finish()
 
     tt = root.table("telemetry")
+    if "file" in tt and not tt.string("file").strip():
+        # "" would resolve to this file's directory, which the telemetry rotation renames away
+        raise tt.fail("file", "is empty: leave the key out to write no telemetry")
     telemetry = TelemetryConfig(
         file=_resolve(base, tt.string("file")) if "file" in tt else None,
         max_bytes=tt.integer("max_bytes", 50_000_000, low=100_000, high=10_000_000_000),
