@@ -598,6 +598,18 @@ def test_a_semicolon_csv_gets_a_hint_on_its_data_rows(
     )
 
 
+def test_a_tab_separated_path_gets_the_hint_on_its_header_and_its_data_rows(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A TSV file (a spreadsheet's other export) was refused with no word about its separator."""
+    hint = "(fields are separated by tabs: path CSV files use ',')"
+    path, check = path_check(tmp_path, "tabs.csv", "x\ty\n0\t0\n10\t0\n", "", capsys)
+    assert check == f"FAIL {path}: line 1: header 'x\\ty' has neither lat,lon nor x,y {hint}"
+    text = "# datum: 48.0, 7.0, 0\nx,y\n0\t0\n10\t0\n"
+    path, check = path_check(tmp_path, "tabs.csv", text, "", capsys)
+    assert check == f"FAIL {path}: line 3: field 'x' is not a number: '0\\t0' {hint}"
+
+
 def test_path_bounds_refuse_a_path_too_long_or_with_too_many_points(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -214,6 +214,15 @@ def _local_points(
     return points, datum
 
 
+def _separator_hint(field: str) -> str:
+    """A hint when one comma-separated field holds several: a ';' (a spreadsheet's export in a
+    locale with decimal commas) or a tab (a TSV file), or "" when neither."""
+    for separator, name in ((";", "';'"), ("\t", "tabs")):
+        if separator in field:
+            return f" (fields are separated by {name}: path CSV files use ',')"
+    return ""
+
+
 def _csv_columns(header: list[str], lineno: int) -> tuple[bool, list[tuple[str, int]]]:
     """(geodetic, [(column name, index)]) from the header row."""
 
@@ -234,8 +243,8 @@ def _csv_columns(header: list[str], lineno: int) -> tuple[bool, list[tuple[str, 
             hint = " (the first line is numbers: the header row is missing)"
         except ValueError:
             hint = ""
-        if len(header) == 1 and ";" in header[0]:
-            hint = " (fields are separated by ';': path CSV files use ',')"
+        if len(header) == 1 and (separator := _separator_hint(header[0])):
+            hint = separator
         raise PathError(f"line {lineno}: header {','.join(header)!r} has {what}{hint}")
     named = (
         [("lat", i_lat), ("lon", i_lon), ("height", i_h)] if geodetic else [("x", i_x), ("y", i_y)]
@@ -297,9 +306,7 @@ def _load_csv(text: str, build: _Build) -> Path:
             try:
                 val = float(field)
             except ValueError as err:
-                hint = (
-                    " (fields are separated by ';': path CSV files use ',')" if ";" in field else ""
-                )
+                hint = _separator_hint(field)
                 raise PathError(
                     f"line {lineno}: field {cname!r} is not a number: {field!r}{hint}"
                 ) from err
