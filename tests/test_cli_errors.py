@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -281,6 +282,27 @@ def test_report_warns_about_the_rows_it_leaves_out(
         "5) left out of the figures",
         f"implementd report: warning: {data}: the last line is cut short (no newline at its "
         "end): left out",
+    ]
+
+
+def test_rows_with_an_infinite_s_are_left_out_of_the_segment_shading_too(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The warning said "left out of the figures", but such a row still ended its segment's
+    shaded span at s = inf (numpy's RuntimeWarnings from matplotlib's transforms on stderr)."""
+    rows = [telemetry_row(0.1 * i) for i in range(10)]
+    rows += [telemetry_row(0.1 * i).replace(",L1,", ",C1,") for i in range(10, 20)]
+    rows[9] = rows[9].replace(f",{4.0 + 0.9:.4f},L1,", ",inf,L1,", 1)  # L1's last row
+    data = tmp_path / "inf-s.csv"
+    data.write_text(telemetry_text(rows), encoding="utf-8")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        code, stdout, err = run_main(["report", str(data), "-o", str(tmp_path / "fig")], capsys)
+    assert code == 0
+    assert "tool_error_vs_s.png" in stdout
+    assert err.splitlines() == [
+        f"implementd report: warning: {data}: 1 row(s) with an infinite value (first on line "
+        "11) left out of the figures"
     ]
 
 

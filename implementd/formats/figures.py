@@ -26,9 +26,19 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from numpy.typing import NDArray
 
 from implementd.errors import TelemetryError
 from implementd.formats.telemetry import Telemetry, meta_path, read_telemetry
+
+
+def _drawn(run: Telemetry) -> NDArray[np.bool_]:
+    """The rows the figures draw: those without an infinite value (the ones ``_check_drawable``
+    warns are left out). NaN stays: it is a row without that value, a gap in the line."""
+    infinite = np.zeros(len(run), dtype=bool)
+    for values in run.columns.values():
+        infinite |= np.isinf(values)
+    return ~infinite
 
 
 def _segment_spans(telemetry: Telemetry, source: Path) -> list[tuple[str, float, float]]:
@@ -42,7 +52,10 @@ def _segment_spans(telemetry: Telemetry, source: Path) -> list[tuple[str, float,
             ) from err
     spans: list[tuple[str, float, float]] = []
     s = telemetry.columns["s"]
+    drawn = _drawn(telemetry)
     for index, name in enumerate(telemetry.segments):
+        if not drawn[index] or math.isnan(s[index]):
+            continue  # a row left out (an infinite value) or without s ends no span
         if not spans or spans[-1][0] != name:
             spans.append((name, float(s[index]), float(s[index])))
         else:
@@ -73,9 +86,7 @@ def _check_drawable(run: Telemetry, source: Path, warn: Callable[[str], None]) -
         raise TelemetryError(
             f"{source}: no row with a finite s and y_T (tool_err) among {len(run)}: nothing to draw"
         )
-    infinite = np.zeros(len(run), dtype=bool)
-    for values in run.columns.values():
-        infinite |= np.isinf(values)
+    infinite = ~_drawn(run)
     if infinite.any():
         first = int(np.flatnonzero(infinite)[0]) + 2  # line numbers: the header is line 1
         warn(
@@ -106,7 +117,10 @@ def write_report(
     fig, axes = plt.subplots(figsize=(11, 4.5))
     _shade_segments(axes, spans)
     for run in runs:
-        axes.plot(run.columns["s"], run.columns["tool_err"], label=run.name, linewidth=1.0)
+        drawn = _drawn(run)
+        axes.plot(
+            run.columns["s"][drawn], run.columns["tool_err"][drawn], label=run.name, linewidth=1.0
+        )
     axes.axhline(0.0, color="k", linewidth=0.5)
     axes.set_xlabel("s (m), curvilinear abscissa of O")
     axes.set_ylabel("implement lateral error y_T (m)")
@@ -116,7 +130,7 @@ def write_report(
     written.append(_save(fig, target / "tool_error_vs_s.png"))
 
     fig, axes = plt.subplots(figsize=(max(5.0, 1.4 * len(runs)), 4.5))
-    data = [np.abs(_finite(run.columns["tool_err"])) for run in runs]
+    data = [np.abs(_finite(run.columns["tool_err"][_drawn(run)])) for run in runs]
     axes.boxplot(
         data, tick_labels=[run.name.replace(" ", "\n", 1) for run in runs], showfliers=False
     )
@@ -129,7 +143,8 @@ def write_report(
     for run in runs:
         ts = run.meta.get("ts")
         if isinstance(ts, int | float) and math.isfinite(ts):
-            by_ts.setdefault(float(ts), []).append(np.abs(_finite(run.columns["tool_err"])))
+            tool_err = run.columns["tool_err"][_drawn(run)]
+            by_ts.setdefault(float(ts), []).append(np.abs(_finite(tool_err)))
     if len(by_ts) >= 2:
         keys = sorted(by_ts)
         fig, axes = plt.subplots(figsize=(8, 4.5))
