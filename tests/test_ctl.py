@@ -340,3 +340,45 @@ def test_status_text_says_which_faults_are_symptoms_of_which_root() -> None:
     lines = format_status(reply, compact=True).splitlines()
     assert "  - encoder_stale: d1" in lines
     assert "  - off_path: d2 (symptom of encoder_stale)" in lines
+
+
+def test_presets_list_keeps_the_description_apart_from_the_verdict() -> None:
+    """'H5 ok, unstable' overflowed its column: "H5 ok, unstable far behind" read as one phrase."""
+    from implementd.cli.ctl import format_reply
+
+    reply = {
+        "active": "rear-weeder",
+        "presets": [
+            {
+                "name": "far",
+                "ts": -6.0,
+                "ty": 0.0,
+                "h5_ok": True,
+                "stable": False,
+                "description": "far behind",
+            },
+            {
+                "name": "wide",
+                "ts": -9.0,
+                "ty": 0.0,
+                "h5_ok": False,
+                "stable": False,
+                "description": "wider",
+            },
+            {
+                "name": "rear-weeder",
+                "ts": -2.5,
+                "ty": -0.5,
+                "h5_ok": True,
+                "stable": True,
+                "description": "the paper's",
+            },
+        ],
+    }
+    lines = format_reply("presets", reply).splitlines()[1:]
+    verdicts = [line.split(" m  ")[-1] for line in lines]
+    assert verdicts == [
+        "H5 ok, unstable        far behind",
+        "H5 violated, unstable  wider",
+        "H5 ok                  the paper's",
+    ]

@@ -457,14 +457,17 @@ def format_reply(command: str, reply: Mapping[str, Any]) -> str:
             lines.append("  y_T: no current deviation to preview")
     elif command == "presets":
         lines.append(f"active: {reply.get('active')}")
-        for preset in reply.get("presets") or []:
-            preset = _dict(preset)
+        presets = [_dict(preset) for preset in reply.get("presets") or []]
+        # the longest, "H5 violated, unstable", sets the column: a description never runs on
+        verdict = len("H5 violated, unstable")
+        for preset in presets:
             h5 = {True: "H5 ok", False: "H5 violated", None: ""}.get(preset.get("h5_ok"), "")
             if preset.get("stable") is False:
                 h5 = f"{h5}, unstable" if h5 else "unstable"
             lines.append(
                 f"  {preset.get('name', '?'):<16} Ts {_num(preset.get('ts'), '+6.2f')} m  "
-                f"Ty {_num(preset.get('ty'), '+6.2f')} m  {h5:<11} {preset.get('description', '')}"
+                f"Ty {_num(preset.get('ty'), '+6.2f')} m  {h5:<{verdict}}  "
+                f"{preset.get('description', '')}"
             )
     elif command == "path":
         path = _dict(reply.get("path"))
