@@ -570,6 +570,44 @@ def test_an_empty_telemetry_file_key_is_a_config_error_not_the_config_directory(
     assert not tmp_path.with_name(tmp_path.name + ".1").exists()
 
 
+@pytest.mark.parametrize(
+    ("output", "other"),
+    [
+        ("telemetry", "path.file"),
+        ("telemetry", "the configuration file"),
+        ("telemetry", "state.file"),
+        ("state", "path.file"),
+        ("state", "can.dbc"),
+    ],
+)
+def test_an_output_naming_a_file_the_daemon_reads_is_a_config_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], output: str, other: str
+) -> None:
+    """telemetry.file = path.file was OK for check-config, and the daemon's first start renamed
+    the path file to path.csv.1 and wrote its telemetry in its place."""
+    config = tmp_path / "implementd.toml"
+    path = tmp_path / "path.csv"
+    path.write_text("# datum: 48.0, 7.0, 0\nx,y\n0,0\n50,0\n", encoding="utf-8")
+    named = {
+        "path.file": path,
+        "the configuration file": config,
+        "state.file": tmp_path / "state.json",
+        "can.dbc": DBC,
+    }[other]
+    extra = f'[path]\nfile = "{path}"\n[{output}]\nfile = "{named}"\n'
+    if other == "state.file":
+        extra += f'[state]\nfile = "{named}"\n'
+    assert write_config(tmp_path, extra) == config
+    before = path.read_bytes()
+    code, stdout, err = run_main(["check-config", str(config)], capsys)
+    assert (code, stdout) == (2, "")
+    assert one_error_line(err) == (
+        f"implementd: error: {output}.file: {named}: is also {other}: the daemon would replace "
+        "it with its own"
+    )
+    assert path.read_bytes() == before
+
+
 def test_run_refuses_a_telemetry_or_state_file_that_is_a_directory_before_opening_anything(
     tmp_path: Path,
 ) -> None:

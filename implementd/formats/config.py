@@ -173,7 +173,31 @@ def load_config(file: str | Path) -> DaemonConfig:
     base = Path(file).resolve().parent
     config = parse_config(root, base)
     root.finish()
+    _refuse_outputs_over_inputs(config, Path(file))
     return config
+
+
+def _refuse_outputs_over_inputs(config: DaemonConfig, file: Path) -> None:
+    """The telemetry rotation renames its file away (``file`` -> ``file.1``) before writing a
+    new one, and a state write replaces its file (temp file, rename): either naming a file the
+    daemon reads, or the other output, would destroy that file at the first start."""
+    inputs = {
+        "the configuration file": file,
+        "path.file": config.path.file,
+        "can.dbc": config.can.dbc,
+        "state.file": config.state_file,
+    }
+    for key, output in (
+        ("telemetry.file", config.telemetry.file),
+        ("state.file", config.state_file),
+    ):
+        if output is None:
+            continue
+        for name, other in inputs.items():
+            if name != key and other is not None and other.resolve() == output.resolve():
+                raise ConfigError(
+                    key, f"{output}: is also {name}: the daemon would replace it with its own"
+                )
 
 
 def _resolve(base: Path, text: str) -> Path:
