@@ -503,6 +503,21 @@ def test_gnss_decode_of_utf16_text_says_so(
     assert (code, err) == (0, "")
 
 
+@pytest.mark.parametrize("encoding", ["utf-32", "utf-32-le", "utf-32-be"])
+def test_gnss_decode_of_utf32_text_names_utf32(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], encoding: str
+) -> None:
+    """The hint named UTF-16, whose iconv gives garbage for a UTF-32 file."""
+    text = RTK_LOG.read_bytes().decode("ascii")
+    file = tmp_path / "utf32.nmea"
+    file.write_bytes(text.encode(encoding))
+    code, _, err = run_main(["gnss", "decode", str(file)], capsys)
+    assert code == 0
+    assert one_error_line(err).endswith(
+        "it looks like UTF-32 text, but NMEA is ASCII; convert it, e.g. iconv -f UTF-32 -t ASCII"
+    )
+
+
 # ---- paths and configuration ------------------------------------------------------------------
 
 

@@ -156,8 +156,10 @@ def _write(out: TextIO, record: dict[str, Any]) -> None:
 
 def _decode_file(
     name: str, path: str | os.PathLike[str], out: TextIO, max_line: int, protocol: GnssProtocol
-) -> int:
-    """Decode one file to ``out``; returns its count of lines that looked like UTF-16."""
+) -> tuple[int, str]:
+    """Decode one file to ``out``; returns its count of lines that looked like UTF-16 or
+    UTF-32 text, and which of the two (from the first line with a '$': then three NULs is
+    UTF-32)."""
     receiver = make_receiver(protocol, max_line_length=max_line)
     offset = 0
     line_no = 1
@@ -171,8 +173,10 @@ def _decode_file(
             record.update(event_record(event))
             _write(out, record)
 
+    first = b""
     with open(path, "rb") as fh:
         while chunk := fh.readline(_CHUNK):
+            first = first or (chunk if b"$" in chunk else b"")  # the first sentence's line
             offset += len(chunk)
             if at_line_start and chunk[:1] == b"#" and _is_text(chunk):
                 comments += 1
@@ -214,7 +218,8 @@ def _decode_file(
     # sentences, as in a u-blox log, has some such lines beside decoded ones)
     decoded = sum(summary["accepted"].values()) + sum(summary["ignored"].values())
     decoded += sum(summary.get("ubx", {}).get("accepted", {}).values())
-    return int(summary["nul_after_dollar"]) if decoded == 0 else 0
+    wide = int(summary["nul_after_dollar"]) if decoded == 0 else 0
+    return wide, "UTF-32" if b"$\x00\x00\x00" in first else "UTF-16"
 
 
 def run(
@@ -237,7 +242,7 @@ def run(
     for path in files:
         name = os.fspath(path)
         try:
-            utf16 = _decode_file(name, path, out, max_line_length, chosen)
+            wide, encoding = _decode_file(name, path, out, max_line_length, chosen)
         except BrokenPipeError:
             raise  # stdout's reader went away (| head): the entry point ends quietly
         except OSError as exc:
@@ -245,11 +250,10 @@ def run(
             err.write(f"implementd gnss decode: cannot read {name!r}: {reason}\n")
             status = EXIT_UNREADABLE
             continue
-        if utf16:
+        if wide:
             err.write(
-                f"implementd gnss decode: {name}: nothing decoded and {utf16} line(s) rejected "
-                "MALFORMED with a NUL after '$': it looks like UTF-16 text, but NMEA is ASCII; "
-                "convert it, e.g. "
-                "iconv -f UTF-16 -t ASCII\n"
+                f"implementd gnss decode: {name}: nothing decoded and {wide} line(s) rejected "
+                f"MALFORMED with a NUL after '$': it looks like {encoding} text, but NMEA is "
+                f"ASCII; convert it, e.g. iconv -f {encoding} -t ASCII\n"
             )
     return status
