@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -284,6 +285,27 @@ def test_report_warns_about_the_rows_it_leaves_out(
     ]
 
 
+def test_rows_with_an_infinite_s_are_left_out_of_the_segment_shading_too(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The warning said "left out of the figures", but such a row still ended its segment's
+    shaded span at s = inf (numpy's RuntimeWarnings from matplotlib's transforms on stderr)."""
+    rows = [telemetry_row(0.1 * i) for i in range(10)]
+    rows += [telemetry_row(0.1 * i).replace(",L1,", ",C1,") for i in range(10, 20)]
+    rows[9] = rows[9].replace(f",{4.0 + 0.9:.4f},L1,", ",inf,L1,", 1)  # L1's last row
+    data = tmp_path / "inf-s.csv"
+    data.write_text(telemetry_text(rows), encoding="utf-8")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        code, stdout, err = run_main(["report", str(data), "-o", str(tmp_path / "fig")], capsys)
+    assert code == 0
+    assert "tool_error_vs_s.png" in stdout
+    assert err.splitlines() == [
+        f"implementd report: warning: {data}: 1 row(s) with an infinite value (first on line "
+        "11) left out of the figures"
+    ]
+
+
 # ---- ctl --------------------------------------------------------------------------------------
 
 
@@ -481,6 +503,21 @@ def test_gnss_decode_of_utf16_text_says_so(
     assert (code, err) == (0, "")
 
 
+@pytest.mark.parametrize("encoding", ["utf-32", "utf-32-le", "utf-32-be"])
+def test_gnss_decode_of_utf32_text_names_utf32(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], encoding: str
+) -> None:
+    """The hint named UTF-16, whose iconv gives garbage for a UTF-32 file."""
+    text = RTK_LOG.read_bytes().decode("ascii")
+    file = tmp_path / "utf32.nmea"
+    file.write_bytes(text.encode(encoding))
+    code, _, err = run_main(["gnss", "decode", str(file)], capsys)
+    assert code == 0
+    assert one_error_line(err).endswith(
+        "it looks like UTF-32 text, but NMEA is ASCII; convert it, e.g. iconv -f UTF-32 -t ASCII"
+    )
+
+
 # ---- paths and configuration ------------------------------------------------------------------
 
 
@@ -506,6 +543,101 @@ def test_an_empty_path_file_key_is_a_config_error_not_a_directory(
     assert one_error_line(err) == (
         "implementd: error: path.file: is empty: leave the key out to start without a path"
     )
+
+
+def start_daemon_expecting_a_refusal(config: Path) -> tuple[int | None, str]:
+    """``implementd run --config`` in a child process: (exit status, its one stderr line), or
+    (None, what it logged) when it started instead of refusing (stopped after 5 s)."""
+    child = subprocess.Popen(
+        [sys.executable, "-m", "implementd.cli", "run", "--config", str(config)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        cwd=REPO,
+    )
+    try:
+        # a refusal comes after the imports (seconds on a loaded machine); a daemon that started
+        # logs daemon_started, then runs until stopped
+        _, err = child.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        child.send_signal(signal.SIGTERM)
+        _, err = child.communicate(timeout=30)
+        return None, err.decode(errors="replace")
+    text = err.decode(errors="replace")
+    return child.returncode, one_error_line(text)
+
+
+def test_an_empty_telemetry_file_key_is_a_config_error_not_the_config_directory(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``file = ""`` resolved to the configuration's own directory: check-config FAILed it as
+    "is a directory", and ``implementd run`` rotated that directory away (renamed it
+    ``<dir>.1``) to write its telemetry in its place."""
+    config = write_config(tmp_path, '[telemetry]\nfile = ""')
+    expected = (
+        "implementd: error: telemetry.file: is empty: leave the key out to write no telemetry"
+    )
+    code, stdout, err = run_main(["check-config", str(config)], capsys)
+    assert (code, stdout) == (2, "")
+    assert one_error_line(err) == expected
+    assert start_daemon_expecting_a_refusal(config) == (2, expected)
+    assert config.exists()
+    assert not tmp_path.with_name(tmp_path.name + ".1").exists()
+
+
+@pytest.mark.parametrize(
+    ("output", "other"),
+    [
+        ("telemetry", "path.file"),
+        ("telemetry", "the configuration file"),
+        ("telemetry", "state.file"),
+        ("state", "path.file"),
+        ("state", "can.dbc"),
+    ],
+)
+def test_an_output_naming_a_file_the_daemon_reads_is_a_config_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], output: str, other: str
+) -> None:
+    """telemetry.file = path.file was OK for check-config, and the daemon's first start renamed
+    the path file to path.csv.1 and wrote its telemetry in its place."""
+    config = tmp_path / "implementd.toml"
+    path = tmp_path / "path.csv"
+    path.write_text("# datum: 48.0, 7.0, 0\nx,y\n0,0\n50,0\n", encoding="utf-8")
+    named = {
+        "path.file": path,
+        "the configuration file": config,
+        "state.file": tmp_path / "state.json",
+        "can.dbc": DBC,
+    }[other]
+    extra = f'[path]\nfile = "{path}"\n[{output}]\nfile = "{named}"\n'
+    if other == "state.file":
+        extra += f'[state]\nfile = "{named}"\n'
+    assert write_config(tmp_path, extra) == config
+    before = path.read_bytes()
+    code, stdout, err = run_main(["check-config", str(config)], capsys)
+    assert (code, stdout) == (2, "")
+    assert one_error_line(err) == (
+        f"implementd: error: {output}.file: {named}: is also {other}: the daemon would replace "
+        "it with its own"
+    )
+    assert path.read_bytes() == before
+
+
+def test_run_refuses_a_telemetry_or_state_file_that_is_a_directory_before_opening_anything(
+    tmp_path: Path,
+) -> None:
+    """The daemon's telemetry rotation renamed such a directory (``<dir>`` -> ``<dir>.1``)."""
+    folder = tmp_path / "kept"
+    folder.mkdir()
+    (folder / "inside").write_text("x", encoding="utf-8")
+    for table in ("telemetry", "state"):
+        config = write_config(tmp_path, f'[{table}]\nfile = "{folder}"')
+        assert start_daemon_expecting_a_refusal(config) == (
+            2,
+            f"implementd: error: {table}.file: {folder}: is a directory, not a file",
+        )
+        assert (folder / "inside").read_text(encoding="utf-8") == "x"
+        assert not folder.with_name("kept.1").exists()
 
 
 def test_an_empty_scenario_path_file_is_named_not_taken_for_its_directory(
@@ -539,6 +671,18 @@ def test_a_semicolon_csv_gets_a_hint_on_its_data_rows(
         f"FAIL {path}: line 3: field 'x' is not a number: '0;0' (fields are separated by ';': "
         "path CSV files use ',')"
     )
+
+
+def test_a_tab_separated_path_gets_the_hint_on_its_header_and_its_data_rows(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A TSV file (a spreadsheet's other export) was refused with no word about its separator."""
+    hint = "(fields are separated by tabs: path CSV files use ',')"
+    path, check = path_check(tmp_path, "tabs.csv", "x\ty\n0\t0\n10\t0\n", "", capsys)
+    assert check == f"FAIL {path}: line 1: header 'x\\ty' has neither lat,lon nor x,y {hint}"
+    text = "# datum: 48.0, 7.0, 0\nx,y\n0\t0\n10\t0\n"
+    path, check = path_check(tmp_path, "tabs.csv", text, "", capsys)
+    assert check == f"FAIL {path}: line 3: field 'x' is not a number: '0\\t0' {hint}"
 
 
 def test_path_bounds_refuse_a_path_too_long_or_with_too_many_points(
@@ -583,6 +727,18 @@ def test_check_config_fails_a_state_file_below_a_regular_file(
     assert about == {
         "state.file": f"FAIL {plain}/state.json: {plain} is a file, not a directory"
     }  # and only there: no WARN "state ... [Errno 20] Not a directory" besides
+
+
+def test_check_config_fails_a_state_file_that_is_a_directory_once(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "state-dir"
+    folder.mkdir()
+    code, checks, _ = check_config(tmp_path, f'[state]\nfile = "{folder}"', capsys)
+    assert code == 1
+    about = {name: line for name, line in checks.items() if str(folder) in line}
+    assert about == {"state.file": f"FAIL {folder}: is a directory, not a file"}
+    # and only there: no WARN "state ... cannot be read: [Errno 21] Is a directory" besides
 
 
 # ---- record -----------------------------------------------------------------------------------
