@@ -116,6 +116,7 @@ def wire(
     on_reading: Callable[[Reading], None] | None = None,
     *,
     clock: Callable[[], float] | None = None,
+    deferred: bool = False,
 ) -> tuple[CanLink, Sink]:
     sink = Sink(protocol, on_reading)
     link = CanLink(
@@ -124,6 +125,7 @@ def wire(
         filters=sink.vehicle.receive_filters(),
         on_send_result=sink.on_send_result,
         clock=clock if clock is not None else time.monotonic,
+        deferred=deferred,
     )
     return link, sink
 
@@ -667,11 +669,16 @@ def test_watchdog_fires_when_frames_stop_and_clears_when_they_resume(protocol: C
     run(body)
 
 
-def test_a_deferred_link_stamps_frames_on_receipt_and_hands_them_over_when_asked(
+def notifier_threads() -> set[threading.Thread]:
+    return {t for t in threading.enumerate() if t.name.startswith("_Notifier")}
+
+
+def test_a_deferred_link_reads_its_bus_when_asked_and_keeps_each_frames_receive_time(
     protocol: CanProtocol,
 ) -> None:
-    """The daemon's link: frames from the reader thread wait for deliver_pending() (each tick),
-    keep the time they were received, and still reach the loop on their own by the batch."""
+    """The daemon's link on a bus without a descriptor: no reader thread; the bus is read when
+    deliver_pending() is called (each tick), and every frame keeps the time it was received
+    (its own timestamp, moved to the link's clock), bounded by the reads around it."""
     channel = channel_name()
     clock = FakeClock(5.0)
     readings: list[Reading] = []
@@ -681,32 +688,57 @@ def test_a_deferred_link_stamps_frames_on_receipt_and_hands_them_over_when_asked
         return CanLink(virtual(channel), sink.on_frame, clock=clock, deferred=True)
 
     async def body() -> None:
+        threads = notifier_threads()
         link = wire_deferred()
-        await link.start()
+        await link.start()  # opened at 5.0: no frame can be older
+        assert notifier_threads() == threads  # no reader thread for this link
         vehicle = Vehicle(protocol, peer_bus(channel))
+        past = peer_bus(channel, preserve_timestamps=True)  # sends frames' own timestamps
         try:
+            sent_before = time.time()
             vehicle.send_angle(0.25)
-            await wait_until(lambda: link.pending == 1, 2.0, "the frame received")
-            await asyncio.sleep(0.05)  # the loop runs: nothing hands the frame over
+            sent_after = time.time()
+            await asyncio.sleep(0.2)  # the loop runs: nothing reads the bus
             assert readings == []
             clock.now = 6.0
+            read_before = time.time()
             link.deliver_pending()
-            assert link.pending == 0
+            read_after = time.time()
             assert len(readings) == 1
             assert isinstance(readings[0], SteeringReading)
-            assert readings[0].received_at == 5.0  # when it was received, not delivered
-            # A full batch wakes the loop without a tick.
-            for _ in range(16):
-                vehicle.send_angle(0.1)
-            await wait_until(lambda: len(readings) == 17, 2.0, "a full batch delivered")
-            # The watchdog hands pending frames over before judging the link.
+            # Received about 0.2 s before the read at 6.0, on the link's clock.
+            assert 6.0 - (read_after - sent_before) <= readings[0].received_at
+            assert readings[0].received_at <= 6.0 - (read_before - sent_after)
+
+            # A timestamp outside the window the frame arrived in is clamped to its end:
+            # after the last read that found the bus empty (6.0), never later than this read.
             clock.now = 7.0
+            ancient = vehicle.angle_frame(0.1)
+            ancient.timestamp = 0.0
+            future = vehicle.angle_frame(0.1)
+            future.timestamp = time.time() + 3600.0
+            past.send(ancient)
+            past.send(future)
+            link.deliver_pending()
+            assert [r.received_at for r in readings[1:]] == [6.0, 7.0]
+
+            # More than a batch: 16 now, the rest on the next pass of the loop.
+            for _ in range(20):
+                vehicle.send_angle(0.1)
+            link.deliver_pending()
+            assert len(readings) == 3 + 16
+            await asyncio.sleep(0)
+            assert len(readings) == 3 + 20
+
+            # The watchdog reads the bus before judging the link.
+            clock.now = 8.0
             vehicle.send_angle(0.2)
-            await wait_until(lambda: link.pending == 1, 2.0, "the frame received")
-            assert link.watchdog(7.1) is False
-            assert len(readings) == 18
+            assert link.watchdog(8.1) is False
+            assert len(readings) == 24
+            assert link.watchdog(8.5) is True  # 0.2 s without a frame
         finally:
             vehicle.bus.shutdown()
+            past.shutdown()
             await link.close()
         assert link.pending == 0
 
@@ -933,9 +965,12 @@ def test_reopen_after_close_works(protocol: CanProtocol) -> None:
 @pytest.mark.usefixtures("loopback")
 # python-can's Notifier thread re-raises after calling on_error: its death is the point here.
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
-@pytest.mark.parametrize("interface", ["test_loopback", "test_loopback_thread"])
+@pytest.mark.parametrize(
+    ("interface", "deferred"),
+    [("test_loopback", False), ("test_loopback_thread", False), ("test_loopback_thread", True)],
+)
 def test_interface_down_fails_the_link_and_reopen_succeeds_once_it_is_back(
-    protocol: CanProtocol, interface: str
+    protocol: CanProtocol, interface: str, deferred: bool
 ) -> None:
     channel = channel_name()
     readings: list[Reading] = []
@@ -944,17 +979,26 @@ def test_interface_down_fails_the_link_and_reopen_succeeds_once_it_is_back(
     )
 
     async def body() -> None:
-        link, sink = wire(settings, protocol, readings.append)
+        link, sink = wire(settings, protocol, readings.append, deferred=deferred)
         await link.start()
         vehicle = Vehicle(protocol, peer_bus(channel, interface))
+
+        def delivered(n: int) -> bool:
+            link.deliver_pending()  # what the daemon's tick does (a no-op unless polled)
+            return len(readings) == n
+
+        def receive_failed() -> bool:
+            link.deliver_pending()
+            return link.failed
+
         with capture_logs() as logs:
             try:
                 vehicle.send_angle(0.1)
-                await wait_until(lambda: len(readings) == 1, 2.0, "a reading")
+                await wait_until(lambda: delivered(1), 2.0, "a reading")
                 assert not link.watchdog(time.monotonic())
 
                 LoopbackBus.set_down(channel, True)
-                await wait_until(lambda: link.failed, 2.0, "the receive failure")
+                await wait_until(receive_failed, 2.0, "the receive failure")
                 assert link.watchdog(time.monotonic()) is True
                 assert link.stats["notifier_errors"] == 1
                 assert "ENETDOWN" in (link.last_error or "")
@@ -971,7 +1015,7 @@ def test_interface_down_fails_the_link_and_reopen_succeeds_once_it_is_back(
                 assert await link.reopen(max_attempts=3) is True
                 assert not link.failed
                 vehicle.send_angle(0.2)
-                await wait_until(lambda: len(readings) == 2, 2.0, "a reading after reopen")
+                await wait_until(lambda: delivered(2), 2.0, "a reading after reopen")
                 assert not link.watchdog(time.monotonic())
                 assert link.send(protocol.encode_setpoint(0.0, False, 1)) is True
             finally:

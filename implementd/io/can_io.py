@@ -30,15 +30,19 @@ blocks that loop for long:
   listener runs on the loop: each frame is stamped with ``clock()`` when the loop handles it
   (monotonic seconds; never the frame's own timestamp, which is wall-clock or absent) and
   handed to ``on_frame`` synchronously, in bus order, error frames included (the connection
-  counts rejections; the daemon logs their summary). A ``deferred`` link (the daemon's) stamps
-  each frame in the reader thread as it is received and hands the pending frames over when
-  :meth:`CanLink.deliver_pending` is called (by every control tick and GNSS chunk, and the
-  watchdog), or once 16 are pending: the loop does not wake for each burst of vehicle frames
-  only to store readings that nothing reads before the next tick.
+  counts rejections; the daemon logs their summary). A ``deferred`` link (the daemon's) on a
+  bus without a descriptor has no thread and no Notifier: the bus is read on the loop,
+  non-blocking, when :meth:`CanLink.deliver_pending` is called (by every control tick and GNSS
+  chunk, and the watchdog), at most 16 frames per loop pass; each frame keeps the time it was
+  received, its own timestamp moved to the link's clock and bounded by the reads before and
+  after it (:class:`_PolledReader`). The loop does not wake for each burst of vehicle frames
+  only to store readings that nothing reads before the next tick; the driver holds them
+  meanwhile (one control period, at most the watchdog's 0.1 s).
 * **Receive failure**: python-can's thread calls ``listener.on_error(exc)`` and dies; for the
   descriptor path a subclass of the Notifier routes a ``recv`` exception (``OSError`` /
   ``CanOperationError`` when the interface goes down) to ``on_error`` the same way instead of
-  leaving it to the loop's exception handler. ``on_error`` logs ``can_receive_failed``, stops
+  leaving it to the loop's exception handler; a polled bus's ``recv`` exception goes the same
+  way. ``on_error`` logs ``can_receive_failed``, stops
   the Notifier and marks the link failed; the bus stays allocated (sends are still tried)
   until the daemon calls :meth:`CanLink.reopen`.
 * **Watchdog** (:meth:`CanLink.watchdog`): True when no frame at all (accepted, rejected or
@@ -244,30 +248,21 @@ class _BatchingListener(_Listener):
     wakes the loop once per batch (``call_soon_threadsafe`` of :meth:`drain`) instead of once
     per frame; :meth:`drain` hands the batch to the link on the loop, in order. A receive error
     is handed to the loop the same way and then re-raised, which ends the thread (as
-    python-can's own loop hand-over does).
+    python-can's own loop hand-over does). (A ``deferred`` link has no thread: _PolledReader.)"""
 
-    ``deferred``: each frame is stamped with the link's clock here, on receipt, and waits for
-    :meth:`deliver` (the daemon's tick calls it through :meth:`CanLink.deliver_pending`); the
-    loop is woken only once ``_BATCH`` frames are pending. The stamp is the receive time either
-    way, so deferring changes no freshness judgement, only which loop pass does the work."""
-
-    def __init__(
-        self, link: CanLink, loop: asyncio.AbstractEventLoop, *, deferred: bool = False
-    ) -> None:
+    def __init__(self, link: CanLink, loop: asyncio.AbstractEventLoop) -> None:
         super().__init__(link)
         self.loop = loop
-        self.deferred = deferred
-        self.queue: deque[tuple[can.Message, float | None]] = deque()
+        self.queue: deque[can.Message] = deque()
         self.lock = threading.Lock()
         self.scheduled = False
 
     def on_message_received(self, msg: can.Message) -> None:
         if not self.active:
             return
-        stamp = self.link._clock() if self.deferred else None
         with self.lock:
-            self.queue.append((msg, stamp))
-            if self.scheduled or (self.deferred and len(self.queue) < _BATCH):
+            self.queue.append(msg)
+            if self.scheduled:
                 return
             self.scheduled = True
         with contextlib.suppress(RuntimeError):  # the loop is closed: nothing to deliver to
@@ -282,28 +277,77 @@ class _BatchingListener(_Listener):
             self.scheduled = more
         if more:
             self.loop.call_soon(self.drain)
-        self._hand_over(batch)
-
-    def deliver(self) -> None:
-        """Everything pending, now, in order (on the loop)."""
-        with self.lock:
-            if not self.queue:
-                return
-            batch = list(self.queue)
-            self.queue.clear()
-        self._hand_over(batch)
-
-    def _hand_over(self, batch: list[tuple[can.Message, float | None]]) -> None:
-        for msg, stamp in batch:
+        for msg in batch:
             if not self.active:  # closed meanwhile: the rest is dropped
                 return
-            self.link._on_frame(msg, stamp)
+            self.link._on_frame(msg)
 
     def on_error(self, exc: Exception) -> None:
         if self.active:
             with contextlib.suppress(RuntimeError):
                 self.loop.call_soon_threadsafe(self.link._on_receive_error, self, exc)
         raise exc
+
+
+class _PolledReader(_Listener):
+    """For a ``deferred`` link on a bus without a descriptor: no reader thread at all. The bus
+    is read on the loop, non-blocking (``recv(0)``), whenever the link's frames are asked for
+    (:meth:`CanLink.deliver_pending`: every tick, every GNSS chunk, the watchdog), so receiving
+    costs no wake-up of its own, no thread and no hand-over between threads.
+
+    Receive time: the frame's own ``timestamp`` (python-can's convention: wall-clock seconds
+    since the epoch at reception, by the driver or the hardware), moved to the link's clock by
+    its age (``time.time() - timestamp``) and trusted only within the window in which the
+    frame must have arrived: after the previous ``recv`` that found the bus empty began
+    (``since``), and no later than the ``recv`` that returned it. A timestamp outside that
+    window (a wall-clock step, an interface that stamps on its own clock or not at all, NaN) is
+    clamped to its nearer end, so a stamp is never off by more than the time between two reads
+    (one control period at most) and never later than the read. A receive error is a failure
+    of the link, as for the reader thread."""
+
+    def __init__(
+        self, link: CanLink, bus: can.BusABC, loop: asyncio.AbstractEventLoop, since: float
+    ) -> None:
+        super().__init__(link)
+        self.bus = bus
+        self.loop = loop
+        self.since = since  # link clock when the bus was last found empty (or opened)
+        self.continued = False  # a poll is scheduled for a backlog of more than _BATCH
+
+    def poll(self) -> None:
+        """Hand every frame the bus holds to the link, in order; a backlog of more than
+        ``_BATCH`` continues on the next loop pass (a flood interleaves with the timers)."""
+        link = self.link
+        clock = link._clock
+        recv = self.bus.recv
+        wall = time.time
+        for _ in range(_BATCH):
+            if not self.active:
+                return
+            before = clock()
+            try:
+                msg = recv(0.0)
+            except Exception as exc:  # CanOperationError, OSError: the link failed
+                self.active = False
+                link._on_receive_error(self, exc)
+                return
+            if msg is None:
+                self.since = before
+                return
+            after = clock()
+            stamp = after - (wall() - msg.timestamp)
+            if not stamp >= self.since:  # also NaN
+                stamp = self.since
+            elif stamp > after:
+                stamp = after
+            link._on_frame(msg, stamp)
+        if not self.continued and self.active:
+            self.continued = True
+            self.loop.call_soon(self._continue)
+
+    def _continue(self) -> None:
+        self.continued = False
+        self.poll()
 
 
 class _OpenAttempt:
@@ -391,19 +435,19 @@ class CanLink:
 
     @property
     def pending(self) -> int:
-        """Frames a ``deferred`` link has received and not handed over yet."""
+        """Frames the Notifier's thread has queued for the loop and not handed over yet."""
         listener = self._listener
         return len(listener.queue) if isinstance(listener, _BatchingListener) else 0
 
     def deliver_pending(self) -> None:
-        """Hand the frames a ``deferred`` link's reader thread has queued to ``on_frame`` now.
+        """Read what a ``deferred`` link's bus holds and hand it to ``on_frame`` now.
 
         On the loop. A no-op for a link that is not deferred or reads a descriptor (there the
         frames are handed over as they are read).
         """
         listener = self._listener
-        if isinstance(listener, _BatchingListener) and listener.deferred:
-            listener.deliver()
+        if isinstance(listener, _PolledReader):
+            listener.poll()
 
     def watchdog(self, now: float) -> bool:
         """True if the inputs must be treated as stale (see the module doc). Call every tick."""
@@ -424,9 +468,12 @@ class CanLink:
 
     def _inputs_stale(self, now: float) -> bool:
         notifier = self._notifier
-        if self._bus is None or notifier is None or self._failed:
+        if self._bus is None or self._failed:
             return True
-        if notifier.stopped or notifier.exception is not None:
+        if notifier is None:
+            if not isinstance(self._listener, _PolledReader):
+                return True
+        elif notifier.stopped or notifier.exception is not None:
             return True
         last = self._last_frame_at if self._last_frame_at is not None else self._opened_at
         if last is None:  # pragma: no cover - set together with the bus
@@ -436,11 +483,13 @@ class CanLink:
 
     def _stale_reason(self, now: float) -> str:
         notifier = self._notifier
-        if self._bus is None or notifier is None:
+        if self._bus is None or (
+            notifier is None and not isinstance(self._listener, _PolledReader)
+        ):
             return "closed"
-        if self._failed or notifier.exception is not None:
+        if self._failed or (notifier is not None and notifier.exception is not None):
             return "receive failed"
-        if notifier.stopped:
+        if notifier is not None and notifier.stopped:
             return "notifier stopped"
         if self._last_frame_at is None:
             return "no frame since open"
@@ -525,13 +574,19 @@ class CanLink:
         """Open a bus and start reading it. Raises ``can.CanInitializationError``."""
         loop = asyncio.get_running_loop()
         settings = self._settings
+        since = self._clock()  # no frame of this bus can have been received before
         bus = await self._create_bus(loop)
         try:
             filtered = self._install_filters(bus)
             threaded = not _has_fileno(bus)
-            if threaded:
+            notifier: can.Notifier | None
+            if threaded and self._deferred:
+                # No descriptor, and frames are only needed when asked for: read on the loop.
+                listener: _Listener = _PolledReader(self, bus, loop, since)
+                notifier, threaded = None, False
+            elif threaded:
                 # No descriptor: python-can's thread reads; frames reach the loop in batches.
-                listener: _Listener = _BatchingListener(self, loop, deferred=self._deferred)
+                listener = _BatchingListener(self, loop)
                 notifier = _Notifier(bus, [listener], timeout=_NOTIFIER_POLL)
             else:
                 listener = _Listener(self)
@@ -550,7 +605,7 @@ class CanLink:
             channel=settings.channel,
             bitrate=settings.bitrate,
             kernel_filters=filtered,
-            reader="thread" if threaded else "fd",
+            reader="thread" if threaded else "fd" if notifier is not None else "poll",
             opens=self._counters["opens"],
         )
 

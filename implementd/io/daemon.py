@@ -2,8 +2,8 @@
 
 Theory of operation
 -------------------
-One event loop runs everything: the GNSS serial reader (``add_reader``, no thread), python-can's
-Notifier delivering frames on the loop, and the fixed-rate control loop. The control loop uses
+One event loop runs everything: the GNSS serial reader (``add_reader``, no thread), the CAN
+bus (a descriptor's Notifier, or polled), and the fixed-rate control loop. The control loop uses
 deadline scheduling on the loop's monotonic clock: tick k is due at t0 + k T and runs as a
 timer callback at its deadline (``loop.call_at``); a tick that starts more than one period late
 skips the deadlines it missed (counted as overruns) instead of running a burst to catch up, so
@@ -11,9 +11,9 @@ lateness never accumulates into drift. Each tick is ``core.tick(now)`` (estimato
 supervisor -> frames) and one non-blocking ``send`` per frame of the snapshot (STEER_CMD, and
 CTRL_STATUS at ``can.status_rate``); nothing on that path blocks. The daemon only moves bytes
 and frames: serial chunks go into the connection as they arrive, CAN frames as they are read
-(a bus with a descriptor) or, from python-can's reader thread, stamped on receipt and handed over
-at the start of the next tick or GNSS chunk (``CanLink`` with ``deferred``); send outcomes are
-reported back to it.
+(a bus with a descriptor) or, on a bus without one, read without blocking at the start of the
+next tick or GNSS chunk with the time each was received (``CanLink`` with ``deferred``: no
+reader thread); send outcomes are reported back to it.
 
 Mode transitions are logged with their reasons as they happen; a summary (rates, lateness,
 rejections, deviations) at ``logging.summary_interval``; rejected CAN frames, per reason, at
@@ -210,8 +210,9 @@ class Daemon:
             filters=self.vehicle.receive_filters(),
             on_send_result=self.core.on_send_result,
             clock=clock,
-            # Frames from a reader thread wait for the next tick (or GNSS chunk), stamped on
-            # receipt: no loop wake-up per burst of vehicle frames (docs/performance.md).
+            # A bus without a descriptor is read at the next tick (or GNSS chunk), each frame
+            # with its receive time: no reader thread, no loop wake-up per burst of vehicle
+            # frames (docs/performance.md).
             deferred=True,
         )
         self.stats = LoopStats()
