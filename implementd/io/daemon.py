@@ -71,6 +71,7 @@ from implementd.protocol.can import CanProtocol, DbcVehicle
 from implementd.protocol.control import ControlHandler, LoadPath
 
 _LATENESS_WINDOW = 4096
+_CAN_CHECK_INTERVAL = 0.1  # s between CAN watchdog checks (from the control loop)
 
 
 @dataclass(slots=True)
@@ -221,6 +222,8 @@ class Daemon:
         self._ready_callbacks: list[Callable[[], None]] = []
         self._tick_callbacks: list[Callable[[Snapshot], None]] = []
         self._rejected_logged: dict[str, int] = {}
+        self._next_rejection_report = clock() + LOG_SUMMARY_INTERVAL
+        self._can_attention = asyncio.Event()  # set by _check_can: the link needs reopening
         self._reload_task: asyncio.Task[None] | None = None
         self._reload_callbacks: list[Callable[[DaemonConfig], None]] = []
         # Telemetry at the control rate (the daemon's estimates), flushed off the loop.
@@ -466,12 +469,14 @@ class Daemon:
         stats = self.stats
         callbacks = self._tick_callbacks
         deliver = self.can.deliver_pending
+        check_can = self._check_can
         start = loop.time()
         index = 1
         handle: asyncio.TimerHandle | None = None
+        next_can_check = -math.inf
 
         def step() -> None:
-            nonlocal index, handle
+            nonlocal index, handle, next_can_check
             deadline = start + index * period
             began = loop.time()
             lateness = began - deadline
@@ -480,8 +485,9 @@ class Daemon:
                 stats.overruns += skipped
                 index += skipped
             try:
-                deliver()  # frames a reader thread queued since the last tick
-                snapshot = tick(clock())
+                deliver()  # the frames received since the last tick (a polled bus)
+                now = clock()
+                snapshot = tick(now)
                 for frame in snapshot.frames:
                     send(frame)
                 stats.record(max(0.0, lateness), loop.time() - deadline)
@@ -491,6 +497,9 @@ class Daemon:
                 self.notifier.watchdog_tick(began)
                 for callback in callbacks:
                     callback(snapshot)
+                if now >= next_can_check:  # here rather than a timer: no wake-up of its own
+                    next_can_check = now + _CAN_CHECK_INTERVAL
+                    check_can(now)
             except Exception as err:
                 if not failed.done():
                     failed.set_exception(err)
@@ -523,24 +532,36 @@ class Daemon:
 
         The control loop keeps running meanwhile: with no frames, the encoder goes stale and the
         supervisor holds FAULT/STANDBY; once frames flow again it returns to READY, never to
-        ENGAGED by itself. Also logs the frames rejected since the last report, per reason.
+        ENGAGED by itself.
         """
-        loop = asyncio.get_running_loop()
-        next_report = loop.time() + LOG_SUMMARY_INTERVAL
+        attention = self._can_attention
         while True:
-            await asyncio.sleep(0.1)
-            # The missing-frames watchdog is independent of the Notifier: a receive thread that
-            # died silently shows as no frames at all (logged by the link on each change); the
-            # inputs then go stale and the supervisor lets go.
-            self.can.watchdog(self.clock())
-            if loop.time() >= next_report:
-                next_report = loop.time() + LOG_SUMMARY_INTERVAL
-                self._log_rejections()
+            # Woken by the control loop's CAN check (_check_can, every _CAN_CHECK_INTERVAL):
+            # no wake-ups of its own while the link is fine.
+            await attention.wait()
+            attention.clear()
             if self.can.failed or not self.can.is_open:
                 self.log.warning("can_link_reopening", error=self.can.last_error)
                 if await self.can.reopen():
                     self.log.info("can_link_reopened")
                     self.notifier.status(self._status_text())
+
+    def _check_can(self, now: float) -> None:
+        """The CAN link's watchdog, from the control loop every ``_CAN_CHECK_INTERVAL``.
+
+        The missing-frames watchdog is independent of the reader: a receive thread that died
+        silently, or a polled bus that stopped delivering, shows as no frames at all (logged by
+        the link on each change); the inputs then go stale and the supervisor lets go. A failed
+        or closed link wakes the recovery task; the frames rejected since the last report are
+        logged, per reason, every ``LOG_SUMMARY_INTERVAL``.
+        """
+        can_link = self.can
+        can_link.watchdog(now)
+        if now >= self._next_rejection_report:
+            self._next_rejection_report = now + LOG_SUMMARY_INTERVAL
+            self._log_rejections()
+        if can_link.failed or not can_link.is_open:
+            self._can_attention.set()
 
     def _log_rejections(self) -> None:
         rejected = self.core.counters().can_rejected
