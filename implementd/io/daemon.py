@@ -76,7 +76,11 @@ _CAN_CHECK_INTERVAL = 0.1  # s between CAN watchdog checks (from the control loo
 
 @dataclass(slots=True)
 class LoopStats:
-    """Control-loop timing, in seconds; lateness = tick start - deadline."""
+    """Control-loop timing, in seconds; lateness = tick start - deadline.
+
+    ``lateness`` and ``work`` hold the latest ticks, at least ``_LATENESS_WINDOW`` once that
+    many ran (at most twice that); :meth:`summary` uses the last ``_LATENESS_WINDOW``.
+    """
 
     ticks: int = 0
     overruns: int = 0
@@ -89,13 +93,16 @@ class LoopStats:
         self.max_lateness = max(self.max_lateness, lateness)
         self.lateness.append(lateness)
         self.work.append(work)
-        if len(self.lateness) > _LATENESS_WINDOW:
-            del self.lateness[: len(self.lateness) - _LATENESS_WINDOW]
-            del self.work[: len(self.work) - _LATENESS_WINDOW]
+        if len(self.lateness) >= 2 * _LATENESS_WINDOW:
+            # Trimmed by whole windows: dropping the oldest value each tick would move both
+            # lists' 32 KB every tick (memory the tick then no longer has in its caches).
+            del self.lateness[:_LATENESS_WINDOW]
+            del self.work[:_LATENESS_WINDOW]
 
     def summary(self) -> dict[str, float | int]:
-        late = np.asarray(self.lateness) if self.lateness else np.zeros(1)
-        work = np.asarray(self.work) if self.work else np.zeros(1)
+        lateness, work_times = self.lateness[-_LATENESS_WINDOW:], self.work[-_LATENESS_WINDOW:]
+        late = np.asarray(lateness) if lateness else np.zeros(1)
+        work = np.asarray(work_times) if work_times else np.zeros(1)
         return {
             "ticks": self.ticks,
             "overruns": self.overruns,
