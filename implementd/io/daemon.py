@@ -229,7 +229,7 @@ class Daemon:
         self._ready_callbacks: list[Callable[[], None]] = []
         self._tick_callbacks: list[Callable[[Snapshot], None]] = []
         self._rejected_logged: dict[str, int] = {}
-        self._next_rejection_report = clock() + LOG_SUMMARY_INTERVAL
+        self._next_rejection_report = math.inf  # loop time; set when the control loop starts
         self._can_attention = asyncio.Event()  # set by _check_can: the link needs reopening
         self._reload_task: asyncio.Task[None] | None = None
         self._reload_callbacks: list[Callable[[DaemonConfig], None]] = []
@@ -480,7 +480,8 @@ class Daemon:
         start = loop.time()
         index = 1
         handle: asyncio.TimerHandle | None = None
-        next_can_check = -math.inf
+        next_can_check = -math.inf  # paced on the loop's clock, as a timer would be
+        self._next_rejection_report = start + LOG_SUMMARY_INTERVAL
 
         def step() -> None:
             nonlocal index, handle, next_can_check
@@ -504,9 +505,9 @@ class Daemon:
                 self.notifier.watchdog_tick(began)
                 for callback in callbacks:
                     callback(snapshot)
-                if now >= next_can_check:  # here rather than a timer: no wake-up of its own
-                    next_can_check = now + _CAN_CHECK_INTERVAL
-                    check_can(now)
+                if began >= next_can_check:  # here rather than a timer: no wake-up of its own
+                    next_can_check = began + _CAN_CHECK_INTERVAL
+                    check_can(now, began)
             except Exception as err:
                 if not failed.done():
                     failed.set_exception(err)
@@ -553,19 +554,20 @@ class Daemon:
                     self.log.info("can_link_reopened")
                     self.notifier.status(self._status_text())
 
-    def _check_can(self, now: float) -> None:
+    def _check_can(self, now: float, loop_now: float) -> None:
         """The CAN link's watchdog, from the control loop every ``_CAN_CHECK_INTERVAL``.
 
         The missing-frames watchdog is independent of the reader: a receive thread that died
         silently, or a polled bus that stopped delivering, shows as no frames at all (logged by
         the link on each change); the inputs then go stale and the supervisor lets go. A failed
         or closed link wakes the recovery task; the frames rejected since the last report are
-        logged, per reason, every ``LOG_SUMMARY_INTERVAL``.
+        logged, per reason, every ``LOG_SUMMARY_INTERVAL``. ``now`` is the link's clock,
+        ``loop_now`` the loop's (which paces the report).
         """
         can_link = self.can
         can_link.watchdog(now)
-        if now >= self._next_rejection_report:
-            self._next_rejection_report = now + LOG_SUMMARY_INTERVAL
+        if loop_now >= self._next_rejection_report:
+            self._next_rejection_report = loop_now + LOG_SUMMARY_INTERVAL
             self._log_rejections()
         if can_link.failed or not can_link.is_open:
             self._can_attention.set()
