@@ -49,13 +49,14 @@ import errno
 import io
 import json
 import math
+import operator
 import os
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import astuple
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from typing import Any, TypedDict
 
@@ -95,6 +96,9 @@ ESTIMATES_NOTE = (
 _MIN_MAX_BYTES = 4096  # the header (~600 bytes) and a long row (a predictive preview) fit
 _NAN = math.nan
 _NO_LAW_COLUMNS = "," * (len(LAW_HEADER) - 1)
+# A row's values in column order, read as they are: ``dataclasses.astuple`` deep-copies each
+# field (45 of format_line's 80 us a row, i.e. of each tick, on this machine).
+_ROW_VALUES = operator.attrgetter(*(f.name for f in dataclass_fields(TelemetryRow)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -161,7 +165,7 @@ def format_line(
     """
     fields = [
         "" if isinstance(value, float) and not math.isfinite(value) else text
-        for value, text in zip(astuple(row), row.as_csv(), strict=True)
+        for value, text in zip(_ROW_VALUES(row), row.as_csv(), strict=True)
     ]
     buffer = io.StringIO()
     csv.writer(buffer, lineterminator=",").writerow([*fields, mode, fault, *sliding])
