@@ -2,8 +2,8 @@
 
 Theory of operation
 -------------------
-One event loop runs everything: the GNSS serial reader (``add_reader``, no thread), python-can's
-Notifier delivering frames on the loop, and the fixed-rate control loop. The control loop uses
+One event loop runs everything: the GNSS serial reader (``add_reader``, no thread), the CAN
+bus (a descriptor's Notifier, or polled), and the fixed-rate control loop. The control loop uses
 deadline scheduling on the loop's monotonic clock: tick k is due at t0 + k T and runs as a
 timer callback at its deadline (``loop.call_at``); a tick that starts more than one period late
 skips the deadlines it missed (counted as overruns) instead of running a burst to catch up, so
@@ -11,9 +11,9 @@ lateness never accumulates into drift. Each tick is ``core.tick(now)`` (estimato
 supervisor -> frames) and one non-blocking ``send`` per frame of the snapshot (STEER_CMD, and
 CTRL_STATUS at ``can.status_rate``); nothing on that path blocks. The daemon only moves bytes
 and frames: serial chunks go into the connection as they arrive, CAN frames as they are read
-(a bus with a descriptor) or, from python-can's reader thread, stamped on receipt and handed over
-at the start of the next tick or GNSS chunk (``CanLink`` with ``deferred``); send outcomes are
-reported back to it.
+(a bus with a descriptor) or, on a bus without one, read without blocking at the start of the
+next tick or GNSS chunk with the time each was received (``CanLink`` with ``deferred``: no
+reader thread); send outcomes are reported back to it.
 
 Mode transitions are logged with their reasons as they happen; a summary (rates, lateness,
 rejections, deviations) at ``logging.summary_interval``; rejected CAN frames, per reason, at
@@ -71,11 +71,16 @@ from implementd.protocol.can import CanProtocol, DbcVehicle
 from implementd.protocol.control import ControlHandler, LoadPath
 
 _LATENESS_WINDOW = 4096
+_CAN_CHECK_INTERVAL = 0.1  # s between CAN watchdog checks (from the control loop)
 
 
 @dataclass(slots=True)
 class LoopStats:
-    """Control-loop timing, in seconds; lateness = tick start - deadline."""
+    """Control-loop timing, in seconds; lateness = tick start - deadline.
+
+    ``lateness`` and ``work`` hold the latest ticks, at least ``_LATENESS_WINDOW`` once that
+    many ran (at most twice that); :meth:`summary` uses the last ``_LATENESS_WINDOW``.
+    """
 
     ticks: int = 0
     overruns: int = 0
@@ -88,13 +93,16 @@ class LoopStats:
         self.max_lateness = max(self.max_lateness, lateness)
         self.lateness.append(lateness)
         self.work.append(work)
-        if len(self.lateness) > _LATENESS_WINDOW:
-            del self.lateness[: len(self.lateness) - _LATENESS_WINDOW]
-            del self.work[: len(self.work) - _LATENESS_WINDOW]
+        if len(self.lateness) >= 2 * _LATENESS_WINDOW:
+            # Trimmed by whole windows: dropping the oldest value each tick would move both
+            # lists' 32 KB every tick (memory the tick then no longer has in its caches).
+            del self.lateness[:_LATENESS_WINDOW]
+            del self.work[:_LATENESS_WINDOW]
 
     def summary(self) -> dict[str, float | int]:
-        late = np.asarray(self.lateness) if self.lateness else np.zeros(1)
-        work = np.asarray(self.work) if self.work else np.zeros(1)
+        lateness, work_times = self.lateness[-_LATENESS_WINDOW:], self.work[-_LATENESS_WINDOW:]
+        late = np.asarray(lateness) if lateness else np.zeros(1)
+        work = np.asarray(work_times) if work_times else np.zeros(1)
         return {
             "ticks": self.ticks,
             "overruns": self.overruns,
@@ -210,8 +218,9 @@ class Daemon:
             filters=self.vehicle.receive_filters(),
             on_send_result=self.core.on_send_result,
             clock=clock,
-            # Frames from a reader thread wait for the next tick (or GNSS chunk), stamped on
-            # receipt: no loop wake-up per burst of vehicle frames (docs/performance.md).
+            # A bus without a descriptor is read at the next tick (or GNSS chunk), each frame
+            # with its receive time: no reader thread, no loop wake-up per burst of vehicle
+            # frames (docs/performance.md).
             deferred=True,
         )
         self.stats = LoopStats()
@@ -220,6 +229,8 @@ class Daemon:
         self._ready_callbacks: list[Callable[[], None]] = []
         self._tick_callbacks: list[Callable[[Snapshot], None]] = []
         self._rejected_logged: dict[str, int] = {}
+        self._next_rejection_report = math.inf  # loop time; set when the control loop starts
+        self._can_attention = asyncio.Event()  # set by _check_can: the link needs reopening
         self._reload_task: asyncio.Task[None] | None = None
         self._reload_callbacks: list[Callable[[DaemonConfig], None]] = []
         # Telemetry at the control rate (the daemon's estimates), flushed off the loop.
@@ -465,12 +476,15 @@ class Daemon:
         stats = self.stats
         callbacks = self._tick_callbacks
         deliver = self.can.deliver_pending
+        check_can = self._check_can
         start = loop.time()
         index = 1
         handle: asyncio.TimerHandle | None = None
+        next_can_check = -math.inf  # paced on the loop's clock, as a timer would be
+        self._next_rejection_report = start + LOG_SUMMARY_INTERVAL
 
         def step() -> None:
-            nonlocal index, handle
+            nonlocal index, handle, next_can_check
             deadline = start + index * period
             began = loop.time()
             lateness = began - deadline
@@ -479,8 +493,9 @@ class Daemon:
                 stats.overruns += skipped
                 index += skipped
             try:
-                deliver()  # frames a reader thread queued since the last tick
-                snapshot = tick(clock())
+                deliver()  # the frames received since the last tick (a polled bus)
+                now = clock()
+                snapshot = tick(now)
                 for frame in snapshot.frames:
                     send(frame)
                 stats.record(max(0.0, lateness), loop.time() - deadline)
@@ -490,6 +505,9 @@ class Daemon:
                 self.notifier.watchdog_tick(began)
                 for callback in callbacks:
                     callback(snapshot)
+                if began >= next_can_check:  # here rather than a timer: no wake-up of its own
+                    next_can_check = began + _CAN_CHECK_INTERVAL
+                    check_can(now, began)
             except Exception as err:
                 if not failed.done():
                     failed.set_exception(err)
@@ -522,24 +540,37 @@ class Daemon:
 
         The control loop keeps running meanwhile: with no frames, the encoder goes stale and the
         supervisor holds FAULT/STANDBY; once frames flow again it returns to READY, never to
-        ENGAGED by itself. Also logs the frames rejected since the last report, per reason.
+        ENGAGED by itself.
         """
-        loop = asyncio.get_running_loop()
-        next_report = loop.time() + LOG_SUMMARY_INTERVAL
+        attention = self._can_attention
         while True:
-            await asyncio.sleep(0.1)
-            # The missing-frames watchdog is independent of the Notifier: a receive thread that
-            # died silently shows as no frames at all (logged by the link on each change); the
-            # inputs then go stale and the supervisor lets go.
-            self.can.watchdog(self.clock())
-            if loop.time() >= next_report:
-                next_report = loop.time() + LOG_SUMMARY_INTERVAL
-                self._log_rejections()
+            # Woken by the control loop's CAN check (_check_can, every _CAN_CHECK_INTERVAL):
+            # no wake-ups of its own while the link is fine.
+            await attention.wait()
+            attention.clear()
             if self.can.failed or not self.can.is_open:
                 self.log.warning("can_link_reopening", error=self.can.last_error)
                 if await self.can.reopen():
                     self.log.info("can_link_reopened")
                     self.notifier.status(self._status_text())
+
+    def _check_can(self, now: float, loop_now: float) -> None:
+        """The CAN link's watchdog, from the control loop every ``_CAN_CHECK_INTERVAL``.
+
+        The missing-frames watchdog is independent of the reader: a receive thread that died
+        silently, or a polled bus that stopped delivering, shows as no frames at all (logged by
+        the link on each change); the inputs then go stale and the supervisor lets go. A failed
+        or closed link wakes the recovery task; the frames rejected since the last report are
+        logged, per reason, every ``LOG_SUMMARY_INTERVAL``. ``now`` is the link's clock,
+        ``loop_now`` the loop's (which paces the report).
+        """
+        can_link = self.can
+        can_link.watchdog(now)
+        if loop_now >= self._next_rejection_report:
+            self._next_rejection_report = loop_now + LOG_SUMMARY_INTERVAL
+            self._log_rejections()
+        if can_link.failed or not can_link.is_open:
+            self._can_attention.set()
 
     def _log_rejections(self) -> None:
         rejected = self.core.counters().can_rejected
