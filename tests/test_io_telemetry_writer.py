@@ -9,6 +9,7 @@ import csv
 import io
 import math
 import os
+import stat
 import statistics
 import tempfile
 import threading
@@ -524,6 +525,59 @@ def test_each_start_begins_a_new_file(tmp_path: FilePath) -> None:
     assert list(read_telemetry(file).columns["t"]) == [100.0, 101.0, 102.0]
     previous = file.with_name("telemetry.csv.1")
     assert list(read_telemetry(previous).columns["t"]) == [0.0, 1.0, 2.0, 3.0, 4.0]
+
+
+def test_a_directory_at_the_file_is_a_write_error_never_renamed(tmp_path: FilePath) -> None:
+    """Before: the start's rotation renamed whatever was at ``file`` (a non-empty directory
+    included: ``DIR`` became ``DIR.1``, its contents with it) and wrote the CSV in its place."""
+    file = tmp_path / "telemetry.csv"
+    file.mkdir()
+    (file / "keep.txt").write_text("an operator's file")
+
+    async def body() -> TelemetryWriter:
+        w = writer(file, backups=3)
+        for k in range(5):
+            w.write(numbered_row(k), "engaged", "", now=0.0)
+        await w.close()
+        return w
+
+    w = run(body)
+    assert (file / "keep.txt").read_text() == "an operator's file"
+    assert not file.with_name("telemetry.csv.1").exists()
+    assert w.stats["write_errors"] >= 1
+    assert w.stats["rows_written"] == 0
+    assert w.stats["rotations"] == 0
+
+
+def test_a_device_at_the_file_is_written_and_never_rotated(tmp_path: FilePath) -> None:
+    """A FIFO (a collector reading the rows) or a device (``/dev/null``) as ``file``: rotation by
+    size would rename the node itself (before: ``/dev/null`` -> ``/dev/null.1`` past
+    ``max_bytes``, and a FIFO failed every write, not seekable). Not a regular file: written,
+    never rotated. (A FIFO, not /dev/null: a regression must not move a device of the machine.)"""
+    fifo = tmp_path / "telemetry.fifo"
+    os.mkfifo(fifo)
+    reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)  # a FIFO opens for writing once read
+    try:
+
+        async def body() -> TelemetryWriter:
+            w = writer(fifo, max_bytes=4096, backups=2)
+            for k in range(200):
+                w.write(numbered_row(k), "engaged", "", now=float(k))
+                if k % 7 == 0:
+                    await w.flush()
+                    with contextlib.suppress(BlockingIOError):
+                        while os.read(reader, 65536):
+                            pass
+            await w.close()
+            return w
+
+        w = run(body)
+    finally:
+        os.close(reader)
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    assert not fifo.with_name("telemetry.fifo.1").exists()
+    assert w.stats["rotations"] == 0
+    assert w.stats["rows_written"] == 200
 
 
 def test_write_errors_are_counted_logged_and_survived(tmp_path: FilePath) -> None:

@@ -234,6 +234,63 @@ def test_stop_signals_let_go_notify_and_remove_the_socket(
     assert not sock.exists(), "control socket file left behind"
 
 
+@pytest.mark.parametrize(
+    "signum",
+    [int(signal.SIGUSR1), int(signal.SIGALRM), signal.SIGRTMIN + 2],
+    ids=["SIGUSR1", "SIGALRM", "SIGRTMIN+2"],
+)
+def test_signals_that_would_kill_by_default_are_logged_and_ignored(signum: int) -> None:
+    """Before: SIGUSR1, SIGUSR2, SIGALRM (and the other signals whose default action is to
+    terminate) killed the engaged daemon at once (exit -10 for SIGUSR1), the last frame on the
+    wire enabled, no disabled frame, the socket file left: as SIGHUP did. Now it keeps steering
+    and logs one ``signal_ignored`` line per signal and 5 s however many arrive; SIGTERM
+    afterwards still lets go."""
+    workdir = short_dir()
+
+    async def main() -> dict[str, Any]:
+        async with rig(workdir) as r:
+            await asyncio.sleep(1.0)
+            assert r.wire.setpoints[-1][1], "not steering before the signal"
+            r.wire.drain()
+            sent = time.monotonic()
+            for _ in range(3):
+                r.process.send_signal(signum)
+                await asyncio.sleep(0.1)
+            await asyncio.sleep(1.0)
+            r.wire.drain()
+            alive = r.process.returncode is None
+            status = await control(r.socket, {"cmd": "status"}) if alive else {}
+            after = [f for f in r.wire.setpoints if f[0] >= sent]
+            r.wire.drain()
+            stop = time.monotonic()
+            r.process.send_signal(signal.SIGTERM)
+            code = await asyncio.wait_for(r.process.wait(), 10.0)
+            await asyncio.sleep(0.2)
+            r.wire.drain()
+            return {
+                "alive": alive,
+                "status": status,
+                "after": after,
+                "code": code,
+                "frames": list(r.wire.setpoints),
+                "stop": stop,
+                "log": r.log,
+            }
+
+    out = asyncio.run(main())
+    assert out["alive"], f"the daemon died of signal {signum} (exit {out['code']})"
+    after = out["after"]
+    print(f"observed: signal {signum} x3 while engaged, {len(after)} set-points in the 1.3 s after")
+    assert out["status"]["mode"] == "engaged", out["status"]
+    assert len(after) >= 10
+    assert all(enabled for _, enabled, _ in after), "steering let go at an ignored signal"
+    ignored = events(out["log"], "signal_ignored")
+    expected = signal.Signals(signum).name if signum < signal.SIGRTMIN else "SIGRTMIN+2"
+    assert [(e["signal"], e["received"]) for e in ignored] == [(expected, 1)], ignored
+    assert out["code"] == 0
+    let_go_checks(out["frames"], out["stop"])
+
+
 def test_sighup_switches_the_log_level_without_a_restart() -> None:
     """``[logging] level`` is re-read on SIGHUP (no --log-level on the command line): a daemon
     started at warning logs no info line; after the file says info and a SIGHUP, it does. A

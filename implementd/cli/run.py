@@ -6,9 +6,10 @@ naming it (exit 2). Then the single-instance lock (:mod:`implementd.io.instance_
 before any device is opened: a second daemon on the same control socket (or, without one, the
 same configuration file) exits 2 with one line naming the other's PID and the lock. SIGHUP is
 ignored until the daemon's loop handles it (a reload; it never stops the daemon), so one that
-arrives during start-up cannot kill it. A telemetry or state file that names a directory fails
-the start as a configuration error (exit 2), before the lock. Exit status 1 when a daemon task
-failed, 0 after a clean stop (SIGTERM, SIGINT, SIGQUIT).
+arrives during start-up cannot kill it; so are the other signals that would kill it by default
+(SIGUSR1/2, SIGALRM, ...; the daemon logs and ignores them). A telemetry or state file that
+names a directory fails the start as a configuration error (exit 2), before the lock. Exit
+status 1 when a daemon task failed, 0 after a clean stop (SIGTERM, SIGINT, SIGQUIT).
 """
 
 from __future__ import annotations
@@ -43,8 +44,12 @@ def run(args: argparse.Namespace) -> int:
     import contextlib
     import signal
 
-    # Not the default action (terminate) while starting: the loop's handler reloads.
-    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    # Not the default action (terminate) while starting: the loop's handlers reload (SIGHUP) or
+    # log (the others); a signal that arrives before them must not kill a starting daemon.
+    from implementd.io.signals import IGNORED_SIGNALS
+
+    for signum in (signal.SIGHUP, *IGNORED_SIGNALS):
+        signal.signal(signum, signal.SIG_IGN)
 
     from implementd.formats.config import load_config
     from implementd.io.daemon import Daemon, new_event_loop

@@ -23,7 +23,10 @@ Stopping (SIGTERM, SIGINT, SIGQUIT, :meth:`Daemon.stop`) sends STOPPING=1 and di
 set-points at the measured angle before the CAN bus is closed, so the ECU sees the controller
 let go rather than fall silent; the control socket file is removed. SIGHUP never stops the
 daemon: it reloads what can be reloaded safely (presets, ``[logging]``;
-:mod:`implementd.io.reload`) off the loop and names what would need a restart.
+:mod:`implementd.io.reload`) off the loop and names what would need a restart. The other
+signals whose default action would kill the process on the spot (:data:`IGNORED_SIGNALS`:
+SIGUSR1/2, the timers, SIGIO, SIGPWR, the real-time signals) are logged and ignored: dying of
+one would leave the last set-point enabled on the bus with no let-go.
 
 Start-up order: the control socket first (the single-instance lock is taken before that, by the
 entry point), then CAN. A CAN link that cannot be opened at start (no slcan port yet, no
@@ -65,12 +68,15 @@ from implementd.io.files import load_configured_path, load_configured_path_and_d
 from implementd.io.reload import plan_reload, read_for_reload
 from implementd.io.sd_notify import SdNotifier
 from implementd.io.serial_gnss import GnssSerialSource, SerialSettings
+from implementd.io.signals import IGNORED_SIGNALS, signal_name
 from implementd.io.state_file import StateStore
 from implementd.io.telemetry_writer import TelemetryTap, TelemetryWriter
 from implementd.protocol.can import CanProtocol, DbcVehicle
 from implementd.protocol.control import ControlHandler, LoadPath
 
 _LATENESS_WINDOW = 4096
+
+_IGNORED_SIGNAL_LOG_INTERVAL = 5.0  # s: a flood of one signal logs once per interval
 _CAN_CHECK_INTERVAL = 0.1  # s between CAN watchdog checks (from the control loop)
 
 
@@ -232,6 +238,8 @@ class Daemon:
         self._next_rejection_report = math.inf  # loop time; set when the control loop starts
         self._can_attention = asyncio.Event()  # set by _check_can: the link needs reopening
         self._reload_task: asyncio.Task[None] | None = None
+        # per ignored signal: (times received, loop time of its last log line)
+        self._ignored_signals: dict[int, tuple[int, float]] = {}
         self._reload_callbacks: list[Callable[[DaemonConfig], None]] = []
         # Telemetry at the control rate (the daemon's estimates), flushed off the loop.
         self.telemetry: TelemetryWriter | None = None
@@ -269,6 +277,22 @@ class Daemon:
 
     def stop(self) -> None:
         self._stop.set()
+
+    def ignore_signal(self, signum: int) -> None:
+        """One of :data:`IGNORED_SIGNALS`: logged (at most once per 5 s per signal, with the
+        count), never acted on."""
+        now = asyncio.get_running_loop().time()
+        count, logged_at = self._ignored_signals.get(signum, (0, -math.inf))
+        count += 1
+        if now - logged_at >= _IGNORED_SIGNAL_LOG_INTERVAL:
+            self.log.warning(
+                "signal_ignored",
+                signal=signal_name(signum),
+                received=count,
+                hint="the daemon stops on SIGTERM, SIGINT or SIGQUIT and reloads on SIGHUP",
+            )
+            logged_at = now
+        self._ignored_signals[signum] = (count, logged_at)
 
     def request_reload(self) -> None:
         """SIGHUP: reload presets and ``[logging]`` off the loop (:mod:`implementd.io.reload`).
@@ -357,6 +381,8 @@ class Daemon:
             for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGQUIT):
                 loop.add_signal_handler(signum, self.stop)
             loop.add_signal_handler(signal.SIGHUP, self.request_reload)
+            for ignored in IGNORED_SIGNALS:
+                loop.add_signal_handler(ignored, self.ignore_signal, ignored)
         if self.control_server is not None:
             await self.control_server.start()
         try:

@@ -32,6 +32,9 @@ closed and renamed ``file`` -> ``file.1`` -> ... -> ``file.<backups>`` (the olde
 every file is readable on its own. Each daemon start also begins a new file (an existing
 non-empty ``file`` is rotated first): the ``t`` column restarts at 0 with every run. An optional
 ``meta`` mapping is written as the ``<file>.meta.json`` sidecar of every file and rotated with it.
+Only a regular file is ever renamed: a ``file`` that is a device (``/dev/null``) or a FIFO (a
+log collector reading it) is written without rotation, and a directory there is a write error
+(counted, logged), never moved.
 
 Errors. A write that fails (disk full, read-only remount, directory gone) is counted and logged
 and never raised into the loop; the file is truncated back to its last fsync'ed size (so no
@@ -51,6 +54,7 @@ import json
 import math
 import operator
 import os
+import stat
 import threading
 import time
 from collections import deque
@@ -262,6 +266,7 @@ class TelemetryWriter:
         self._handle: io.BufferedWriter | None = None
         self._size = 0
         self._durable_size = 0
+        self._rotatable = True  # the open file is a regular file (others are never renamed)
         self._started = False
         self._closed_file = False
         # Counters (ints: written by one thread, read by the other).
@@ -413,7 +418,11 @@ class TelemetryWriter:
                 handle = self._open()
                 for line in lines:
                     data = line.encode("utf-8")
-                    if self._size + len(data) > self._max_bytes and self._size > len(self._header):
+                    if (
+                        self._size + len(data) > self._max_bytes
+                        and self._size > len(self._header)
+                        and self._rotatable
+                    ):
                         self._sync(handle)
                         done += unsynced
                         unsynced = 0
@@ -444,14 +453,18 @@ class TelemetryWriter:
         file = self._file
         file.parent.mkdir(parents=True, exist_ok=True)
         if not self._started:
-            # Each start begins a new file; the previous run's becomes file.1.
+            # Each start begins a new file; the previous run's becomes file.1. Only a regular
+            # file is moved: a directory there fails the open below (a write error).
             with contextlib.suppress(FileNotFoundError):
-                if file.stat().st_size > 0:
+                status = os.stat(file)
+                if stat.S_ISREG(status.st_mode) and status.st_size > 0:
                     self._rotate()
             self._started = True
         handle = open(file, "ab")  # noqa: SIM115 - kept open across batches
         self._handle = handle
-        self._size = self._durable_size = handle.seek(0, io.SEEK_END)
+        self._rotatable = stat.S_ISREG(os.fstat(handle.fileno()).st_mode)
+        # a FIFO cannot seek; it (like a device) starts empty for each reader
+        self._size = self._durable_size = handle.seek(0, io.SEEK_END) if self._rotatable else 0
         if self._size == 0:
             handle.write(self._header)
             self._size = len(self._header)
