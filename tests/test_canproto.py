@@ -7,6 +7,7 @@ hand decoding of little-endian fields, and the text of python-can's ASC captures
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
@@ -68,7 +69,12 @@ from implementd.protocol.can import (
     SetpointCommand,
     SpeedReading,
     SteeringReading,
+    Verdict,
+    _accepted,
     _decode_raw,
+    _ecu_status,
+    _speed_reading,
+    _steering_reading,
 )
 
 TESTS = Path(__file__).resolve().parent
@@ -983,3 +989,128 @@ def test_fast_codec_agrees_with_cantools_strict_encode_and_decode(
     if expected is not None:
         raw = message.decode(expected, decode_choices=False, scaling=False)
         assert _decode_raw(proto._codecs[kind].fields, expected) == raw
+
+
+# -- the receive path's compiled plans against cantools ------------------------------------------
+
+_SI_PER_UNIT = {"deg": DEG, "m/s": 1.0, "mm": 1e-3, "cm": 1e-2, "": 1.0}
+_RX_NODE = {
+    MessageKind.STEER_ANGLE_SENSOR: Node.IMPLEMENTD,
+    MessageKind.VEHICLE_SPEED: Node.IMPLEMENTD,
+    MessageKind.ECU_STATUS: Node.IMPLEMENTD,
+    MessageKind.STEER_CMD: Node.VEHICLE_ECU,
+    MessageKind.CTRL_STATUS: Node.VEHICLE_ECU,
+}
+
+
+def expected_verdict(
+    db: cantools.database.Database, kind: MessageKind, payload: bytes, t: float
+) -> tuple[RejectReason | None, object]:
+    """What a first frame of ``payload`` must give, from cantools' decode and the DBC alone."""
+    message = db.get_message_by_name(kind.value)
+    raw: Any = message.decode(payload, decode_choices=False, scaling=False)  # name -> int
+    phys: Any = message.decode(payload, decode_choices=False, scaling=True)  # name -> number
+    flag = {
+        MessageKind.STEER_ANGLE_SENSOR: "WHEEL_ANGLE_VALID",
+        MessageKind.VEHICLE_SPEED: "SPEED_VALID",
+    }.get(kind)
+    if flag is not None and raw[flag] == 0:
+        return RejectReason.INVALID_FLAG, None
+    for sig in message.signals:
+        tol = abs(float(sig.scale)) * 1e-6
+        if sig.choices and raw[sig.name] not in sig.choices:
+            return RejectReason.OUT_OF_RANGE, None
+        lo, hi = float(sig.minimum or 0.0), float(sig.maximum or 0.0)  # every signal has both
+        if not lo - tol <= phys[sig.name] <= hi + tol:
+            return RejectReason.OUT_OF_RANGE, None
+
+    def si(name: str) -> Any:
+        unit = message.get_signal_by_name(name).unit or ""
+        return pytest.approx(phys[name] * _SI_PER_UNIT[unit], rel=1e-12, abs=1e-15)
+
+    counter = raw["COUNTER"]
+    if kind is MessageKind.STEER_ANGLE_SENSOR:
+        return None, SteeringReading(si("WHEEL_ANGLE"), counter, t)
+    if kind is MessageKind.VEHICLE_SPEED:
+        return None, SpeedReading(si("SPEED"), counter, t)
+    if kind is MessageKind.ECU_STATUS:
+        available, override = bool(raw["AUTOSTEER_AVAILABLE"]), bool(raw["OPERATOR_OVERRIDE"])
+        return None, EcuStatus(available, override, bool(raw["ECU_FAULT"]), counter, t)
+    if kind is MessageKind.STEER_CMD:
+        return None, SetpointCommand(si("STEER_ANGLE_REQ"), bool(raw["STEER_ENABLE"]), counter, t)
+    return None, ControllerStatus(
+        ControllerMode(raw["CTRL_MODE"]),
+        LawCode(raw["CTRL_LAW"]),
+        FaultCode(raw["FAULT_CODE"]),
+        si("Y_T") if raw["Y_T_VALID"] else None,
+        si("IMPL_TS"),
+        si("IMPL_TY"),
+        counter,
+        t,
+    )
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.sampled_from(list(MessageKind)), st.binary(min_size=8, max_size=8), st.booleans())
+def test_receiver_agrees_with_cantools_decode(
+    proto: CanProtocol,
+    db: cantools.database.Database,
+    kind: MessageKind,
+    payload: bytes,
+    small: bool,
+) -> None:
+    """Any payload (with its CRC) of every message: the reason, the reading's type and values
+    are what cantools' decode of the DBC says, and the counters say the same."""
+    data = bytearray(payload)
+    if small:  # a value well inside the range and the validity flag set, so most are accepted
+        data[0], data[1], data[2] = data[0], data[1] & 0x07, data[2] | 0x01
+    if proto._codecs[kind].checksum_byte is not None:
+        data[7] = proto.checksum(kind, data)
+    msg = can.Message(arbitration_id=proto.frame_id(kind), is_extended_id=False, data=data, dlc=8)
+    receiver = CanReceiver(proto, node=_RX_NODE[kind])
+    verdict = receiver.classify(msg, 2.5)
+    reason, reading = expected_verdict(db, kind, bytes(data), 2.5)
+    assert (verdict.reason, verdict.kind, verdict.extra) == (reason, kind, ())
+    assert verdict.reading == reading
+    assert type(verdict.reading) is type(reading)
+    status = receiver.source_status(kind)
+    assert status.accepted == (reason is None)
+    assert status.last_fresh_at == 2.5
+    assert status.last_outcome is reason
+    assert dict(status.rejected) == ({} if reason is None else {reason: 1})
+
+
+@given(st.binary(max_size=4), st.binary(min_size=1, max_size=12), st.integers(0, 11))
+def test_crc_resumed_after_a_prefix_equals_the_crc_of_the_joined_bytes(
+    proto: CanProtocol, prefix: bytes, data: bytes, skip: int
+) -> None:
+    crc8 = proto._crc
+    skip %= len(data)
+    joined = prefix + data[:skip] + data[skip + 1 :]
+    assert crc8.resume_skipping(crc8.register(prefix), data, skip) == crc8(joined)
+    assert crc8(joined) == ref_crc8_j1850(joined)
+
+
+def test_readings_built_through_their_slots_equal_the_constructed_ones() -> None:
+    """The receive path's constructors make the same frozen objects as the classes' own."""
+    built: list[tuple[Any, Any]] = [
+        (_steering_reading(0.25, 3, 1.5), SteeringReading(0.25, 3, 1.5)),
+        (_speed_reading(-1.0, 15, 2.0), SpeedReading(-1.0, 15, 2.0)),
+        (_ecu_status(True, False, True, 0, 3.0), EcuStatus(True, False, True, 0, 3.0)),
+    ]
+    reading = SteeringReading(0.1, 1, 0.0)
+    built.append(
+        (
+            _accepted(reading, MessageKind.STEER_ANGLE_SENSOR),
+            Verdict(reading, None, MessageKind.STEER_ANGLE_SENSOR),
+        )
+    )
+    for fast, slow in built:
+        assert type(fast) is type(slow)
+        assert fast == slow
+        assert hash(fast) == hash(slow)
+        assert repr(fast) == repr(slow)
+        assert dataclasses.astuple(fast) == dataclasses.astuple(slow)
+        first = dataclasses.fields(fast)[0].name
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(fast, first, None)

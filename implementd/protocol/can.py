@@ -22,8 +22,9 @@ error-frame decoding are specified in docs/can.md.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum, IntEnum, StrEnum
 from pathlib import Path
@@ -376,6 +377,8 @@ class _Field:
     start: int  # bit of the LSB (cantools' numbering for little-endian signals)
     length: int
     signed: bool
+    mask: int  # (1 << length) - 1
+    sign: int  # the sign bit, 1 << (length - 1), if signed; else 0
     conversion: Any  # cantools' BaseConversion of the signal
     minimum: float | None
     maximum: float | None
@@ -400,16 +403,20 @@ class _Field:
         return int(raw)
 
 
+def _field_raw(word: int, shift: int, mask: int, sign: int) -> int:
+    """One field of a payload read as a little-endian integer ``word``.
+
+    ``sign`` is the field's sign bit (0 if unsigned): ``(x ^ sign) - sign`` is the two's
+    complement value without a branch, and leaves an unsigned field as it is. The receive path
+    inlines this expression (a call per field costs as much as the arithmetic).
+    """
+    return (((word >> shift) & mask) ^ sign) - sign
+
+
 def _decode_raw(fields: tuple[_Field, ...], data: bytes) -> dict[str, int]:
     """The raw fields of a payload of the right length, as cantools' decode(scaling=False)."""
     word = int.from_bytes(data, "little")
-    values: dict[str, int] = {}
-    for f in fields:
-        raw = (word >> f.start) & ((1 << f.length) - 1)
-        if f.signed and raw >> (f.length - 1):
-            raw -= 1 << f.length
-        values[f.name] = raw
-    return values
+    return {f.name: _field_raw(word, f.start, f.mask, f.sign) for f in fields}
 
 
 def _fields(msg: DbcMessage) -> tuple[_Field, ...]:
@@ -423,6 +430,8 @@ def _fields(msg: DbcMessage) -> tuple[_Field, ...]:
                 start=sig.start,
                 length=sig.length,
                 signed=bool(sig.is_signed),
+                mask=(1 << sig.length) - 1,
+                sign=1 << (sig.length - 1) if sig.is_signed else 0,
                 conversion=conversion,
                 minimum=sig.minimum,
                 maximum=sig.maximum,
@@ -654,9 +663,24 @@ class _Crc8:
         return cls(table, cfg.init_value, cfg.final_xor_value)
 
     def __call__(self, data: bytes | bytearray) -> int:
-        reg = self.init
+        return self.register(data) ^ self.xor_out
+
+    def register(self, data: bytes | bytearray, reg: int | None = None) -> int:
+        """The register after ``data``, from ``reg`` (default: the initial value), before the
+        final xor: the receiver computes it once for each message's ID prefix."""
+        reg = self.init if reg is None else reg
         table = self.table
         for byte in data:
+            reg = table[reg ^ byte]
+        return reg
+
+    def resume_skipping(self, reg: int, data: bytes, skip: int) -> int:
+        """The CRC from register ``reg`` (see :meth:`register`) over ``data`` without its byte
+        ``skip`` (the CHECKSUM's own), without joining the pieces into a new buffer."""
+        table = self.table
+        for byte in data[:skip]:
+            reg = table[reg ^ byte]
+        for byte in data[skip + 1 :]:
             reg = table[reg ^ byte]
         return reg ^ self.xor_out
 
@@ -885,35 +909,154 @@ class ControllerStatus:
 Reading: TypeAlias = SteeringReading | SpeedReading | EcuStatus | SetpointCommand | ControllerStatus
 
 
-def _reading(kind: MessageKind, codec: _MessageCodec, raw: Mapping[str, int], t: float) -> Reading:
-    def si(name: str) -> float:
-        return codec.signals[name].to_si(raw[name])
+# The receive path builds the readings it accepts (up to 170 a second) and their Verdict with
+# these instead of the dataclass __init__, which assigns each field of a frozen dataclass through
+# object.__setattr__, a generic lookup by name: setting the slot descriptors directly builds the
+# same object (same class, fields, equality, hash, repr) in about 60 % of the time.
+# _slot_setters checks at import that each class is a frozen slots dataclass whose fields are
+# exactly the ones set, in order, with nothing __init__ would run besides (no __post_init__, no
+# init=False field): a field added or renamed stops the import instead of being left unset.
 
-    counter = raw["COUNTER"]
+_new_object: Final = object.__new__
+
+
+def _slot_setters(
+    cls: type, names: tuple[str, ...]
+) -> tuple[Callable[[object, object], None], ...]:
+    params = getattr(cls, "__dataclass_params__", None)
+    found = tuple(f.name for f in dataclasses.fields(cls) if f.init) if params is not None else ()
+    if (
+        params is None
+        or not params.frozen
+        or "__slots__" not in vars(cls)
+        or found != names
+        or len(dataclasses.fields(cls)) != len(names)
+        or hasattr(cls, "__post_init__")
+    ):  # pragma: no cover - a programming error, caught by any import
+        raise TypeError(f"{cls.__name__}: fields {found}, expected {names}")
+    return tuple(vars(cls)[name].__set__ for name in names)
+
+
+_STEERING_SLOTS: Final = _slot_setters(SteeringReading, ("angle", "counter", "received_at"))
+_SPEED_SLOTS: Final = _slot_setters(SpeedReading, ("speed", "counter", "received_at"))
+_ECU_SLOTS: Final = _slot_setters(
+    EcuStatus, ("autosteer_available", "override", "fault", "counter", "received_at")
+)
+
+
+def _steering_reading(angle: float, counter: int, t: float) -> SteeringReading:
+    """``SteeringReading(angle, counter, t)``, faster (see above)."""
+    reading: SteeringReading = _new_object(SteeringReading)
+    set_angle, set_counter, set_t = _STEERING_SLOTS
+    set_angle(reading, angle)
+    set_counter(reading, counter)
+    set_t(reading, t)
+    return reading
+
+
+def _speed_reading(speed: float, counter: int, t: float) -> SpeedReading:
+    """``SpeedReading(speed, counter, t)``, faster (see above)."""
+    reading: SpeedReading = _new_object(SpeedReading)
+    set_speed, set_counter, set_t = _SPEED_SLOTS
+    set_speed(reading, speed)
+    set_counter(reading, counter)
+    set_t(reading, t)
+    return reading
+
+
+def _ecu_status(available: bool, override: bool, fault: bool, counter: int, t: float) -> EcuStatus:
+    """``EcuStatus(available, override, fault, counter, t)``, faster (see above)."""
+    reading: EcuStatus = _new_object(EcuStatus)
+    set_available, set_override, set_fault, set_counter, set_t = _ECU_SLOTS
+    set_available(reading, available)
+    set_override(reading, override)
+    set_fault(reading, fault)
+    set_counter(reading, counter)
+    set_t(reading, t)
+    return reading
+
+
+# (payload word, counter, received_at) -> the reading of a frame that passed every check.
+_ReadingBuilder: TypeAlias = Callable[[int, int, float], Reading]
+
+
+def _reading_builder(codec: _MessageCodec) -> _ReadingBuilder:
+    """The function that turns an accepted payload of ``codec``'s message into its reading.
+
+    Everything per message is looked up here, once: each signal's place in the payload word
+    (see :func:`_field_raw`) and its scaling. A physical value is ``(raw * scale + offset) * si``,
+    the same operations in the same order as :meth:`_SignalCodec.to_si`, so the same float.
+    """
+    layout = {f.name: (f.start, f.mask, f.sign) for f in codec.fields}
+
+    def flag(name: str) -> int:  # the shift of a 1-bit unsigned signal (checked by the specs)
+        return layout[name][0]
+
+    def physical(name: str) -> tuple[int, int, int, float, float, float]:
+        sig = codec.signals[name]
+        return (*layout[name], sig.scale, sig.offset, sig.si)
+
+    kind = codec.kind
     if kind is MessageKind.STEER_ANGLE_SENSOR:
-        return SteeringReading(si("WHEEL_ANGLE"), counter, t)
+        a_shift, a_mask, a_sign, a_scale, a_offset, a_si = physical("WHEEL_ANGLE")
+
+        def steering(word: int, counter: int, t: float) -> Reading:
+            raw = (((word >> a_shift) & a_mask) ^ a_sign) - a_sign
+            return _steering_reading((raw * a_scale + a_offset) * a_si, counter, t)
+
+        return steering
     if kind is MessageKind.VEHICLE_SPEED:
-        return SpeedReading(si("SPEED"), counter, t)
+        v_shift, v_mask, v_sign, v_scale, v_offset, v_si = physical("SPEED")
+
+        def speed(word: int, counter: int, t: float) -> Reading:
+            raw = (((word >> v_shift) & v_mask) ^ v_sign) - v_sign
+            return _speed_reading((raw * v_scale + v_offset) * v_si, counter, t)
+
+        return speed
     if kind is MessageKind.ECU_STATUS:
-        return EcuStatus(
-            bool(raw["AUTOSTEER_AVAILABLE"]),
-            bool(raw["OPERATOR_OVERRIDE"]),
-            bool(raw["ECU_FAULT"]),
+        available = flag("AUTOSTEER_AVAILABLE")
+        override = flag("OPERATOR_OVERRIDE")
+        fault = flag("ECU_FAULT")
+
+        def ecu(word: int, counter: int, t: float) -> Reading:
+            return _ecu_status(
+                bool((word >> available) & 1),
+                bool((word >> override) & 1),
+                bool((word >> fault) & 1),
+                counter,
+                t,
+            )
+
+        return ecu
+
+    # The vehicle side's messages (simulator, tests): not on the daemon's path.
+    def si(word: int, name: str) -> float:
+        return codec.signals[name].to_si(_field_raw(word, *layout[name]))
+
+    def raw(word: int, name: str) -> int:
+        return _field_raw(word, *layout[name])
+
+    if kind is MessageKind.STEER_CMD:
+
+        def setpoint(word: int, counter: int, t: float) -> Reading:
+            enable = bool(raw(word, "STEER_ENABLE"))
+            return SetpointCommand(si(word, "STEER_ANGLE_REQ"), enable, counter, t)
+
+        return setpoint
+
+    def status(word: int, counter: int, t: float) -> Reading:
+        return ControllerStatus(
+            ControllerMode(raw(word, "CTRL_MODE")),
+            LawCode(raw(word, "CTRL_LAW")),
+            FaultCode(raw(word, "FAULT_CODE")),
+            si(word, "Y_T") if raw(word, "Y_T_VALID") else None,
+            si(word, "IMPL_TS"),
+            si(word, "IMPL_TY"),
             counter,
             t,
         )
-    if kind is MessageKind.STEER_CMD:
-        return SetpointCommand(si("STEER_ANGLE_REQ"), bool(raw["STEER_ENABLE"]), counter, t)
-    return ControllerStatus(
-        ControllerMode(raw["CTRL_MODE"]),
-        LawCode(raw["CTRL_LAW"]),
-        FaultCode(raw["FAULT_CODE"]),
-        si("Y_T") if raw["Y_T_VALID"] else None,
-        si("IMPL_TS"),
-        si("IMPL_TY"),
-        counter,
-        t,
-    )
+
+    return status
 
 
 # --------------------------------------------------------------------------------------------
@@ -1181,6 +1324,74 @@ class _Track:
     rejected: dict[RejectReason, int] = field(default_factory=dict)
 
 
+# One signal whose DBC range is narrower than its field: (shift, mask, sign, raw_lo, raw_hi,
+# value table); see _field_raw.
+_RangeCheck: TypeAlias = tuple[int, int, int, int, int, frozenset[int] | None]
+
+
+@dataclass(frozen=True, slots=True)
+class _RxPlan:
+    """One received message's checks, compiled from its codec when the receiver is built.
+
+    The payload is read once as a little-endian integer (``word``). Before the reading is built
+    only what the checks need is decoded: the counter, the validity flag and the signals whose
+    DBC range is narrower than their bit field (a 1-bit flag or the 4-bit counter spanning their
+    field cannot be out of range, and the CHECKSUM byte is checked by the CRC). The CRC resumes
+    from the register after the frame ID's two bytes, which are the same for every frame.
+    """
+
+    kind: MessageKind
+    track: _Track
+    length: int
+    checksum_byte: int | None
+    crc_seed: int  # the CRC register after id_prefix
+    counter_shift: int
+    validity_shift: int | None
+    ranged: tuple[_RangeCheck, ...]
+    build: _ReadingBuilder
+
+    @classmethod
+    def compile(cls, codec: _MessageCodec, track: _Track, crc: _Crc8) -> _RxPlan:
+        layout = {f.name: f for f in codec.fields}
+        # parse_protocol guarantees it (every spec'd signal is in the DBC, nothing else is):
+        # the check the per-frame "undecodable" test made, done once.
+        if set(layout) != set(codec.signals):  # pragma: no cover - see _check_message
+            raise DbcError(f"{codec.kind}: signals {sorted(layout)} != {sorted(codec.signals)}")
+        ranged = []
+        for name, sig in codec.signals.items():
+            f = layout[name]
+            lowest, highest = -f.sign, f.mask - 2 * f.sign  # what the field can hold
+            if sig.choices is not None or sig.raw_lo > lowest or sig.raw_hi < highest:
+                ranged.append((f.start, f.mask, f.sign, sig.raw_lo, sig.raw_hi, sig.choices))
+        validity = None if codec.validity is None else layout[codec.validity].start
+        return cls(
+            kind=codec.kind,
+            track=track,
+            length=codec.length,
+            checksum_byte=codec.checksum_byte,
+            crc_seed=crc.register(codec.id_prefix),
+            counter_shift=layout["COUNTER"].start,
+            validity_shift=validity,
+            ranged=tuple(ranged),
+            build=_reading_builder(codec),
+        )
+
+
+_COUNTER_MASK: Final = COUNTER_MODULUS - 1
+_VERDICT_SLOTS: Final = _slot_setters(Verdict, ("reading", "reason", "kind", "extra"))
+
+
+def _accepted(reading: Reading, kind: MessageKind) -> Verdict:
+    """``Verdict(reading, None, kind)``, faster (see _slot_setters)."""
+    verdict: Verdict = _new_object(Verdict)
+    set_reading, set_reason, set_kind, set_extra = _VERDICT_SLOTS
+    set_reading(verdict, reading)
+    set_reason(verdict, None)
+    set_kind(verdict, kind)
+    set_extra(verdict, ())
+    return verdict
+
+
 class CanReceiver:
     """Validates received frames for one node into typed readings (see the module doc).
 
@@ -1215,7 +1426,17 @@ class CanReceiver:
             if not (math.isfinite(after) and after > 0.0):
                 raise ValueError(f"resync_after[{codec.kind}] must be > 0 s, got {after!r}")
             self._tracks[codec.kind] = _Track(after)
+        self._plans: dict[int, _RxPlan] = {
+            frame_id: _RxPlan.compile(codec, self._tracks[codec.kind], protocol._crc)
+            for frame_id, codec in self._rx.items()
+        }
         self._rejections: dict[RejectReason, int] = dict.fromkeys(RejectReason, 0)
+        # A rejection's verdict carries no reading: one immutable object per (reason, message).
+        self._rejected: dict[tuple[RejectReason, MessageKind | None], Verdict] = {
+            (reason, kind): Verdict(None, reason, kind)
+            for reason in RejectReason
+            for kind in (None, *self._tracks)
+        }
 
     @property
     def rejections(self) -> Mapping[RejectReason, int]:
@@ -1243,7 +1464,8 @@ class CanReceiver:
 
     def classify(self, msg: can.Message, received_at: float) -> Verdict:
         """Like :meth:`accept`, also telling why a frame was rejected."""
-        if not (isinstance(received_at, int | float) and math.isfinite(received_at)):
+        # isinstance with a tuple: the same test as int | float, cheaper to evaluate.
+        if not (isinstance(received_at, (int, float)) and math.isfinite(received_at)):
             return self._reject(RejectReason.BAD_TIMESTAMP)
         if msg.is_error_frame:
             self.bus_health.on_error_frame(msg, received_at)
@@ -1257,24 +1479,21 @@ class CanReceiver:
             return self._reject(RejectReason.DLC_MISMATCH)
         if msg.is_extended_id:
             return self._reject(RejectReason.EXTENDED_ID)
-        codec = self._rx.get(msg.arbitration_id)
-        if codec is None:
+        plan = self._plans.get(msg.arbitration_id)
+        if plan is None:
             if msg.arbitration_id in self._own_ids:
                 return self._reject(RejectReason.OWN_ID)
             return self._reject(RejectReason.UNKNOWN_ID)
-        track = self._tracks[codec.kind]
-        if len(data) != codec.length:
-            return self._reject(RejectReason.WRONG_DLC, track, codec.kind)
-        k = codec.checksum_byte
-        if k is not None and data[k] != self.protocol._crc(
-            codec.id_prefix + data[:k] + data[k + 1 :]
-        ):
-            return self._reject(RejectReason.BAD_CHECKSUM, track, codec.kind)
-        values = _decode_raw(codec.fields, data)
-        if len(values) != len(codec.signals):
-            return self._reject(RejectReason.UNDECODABLE, track, codec.kind)
+        track = plan.track
+        kind = plan.kind
+        if len(data) != plan.length:
+            return self._reject(RejectReason.WRONG_DLC, track, kind)
+        k = plan.checksum_byte
+        if k is not None and data[k] != self.protocol._crc.resume_skipping(plan.crc_seed, data, k):
+            return self._reject(RejectReason.BAD_CHECKSUM, track, kind)
+        word = int.from_bytes(data, "little")
 
-        counter = values["COUNTER"]
+        counter = (word >> plan.counter_shift) & _COUNTER_MASK
         silent = received_at - track.last_heard_at > track.resync_after
         track.last_heard_at = received_at
         if track.counter is None or silent:
@@ -1283,30 +1502,28 @@ class CanReceiver:
         else:
             step = (counter - track.counter) % COUNTER_MODULUS
             if step == 0:
-                return self._reject(RejectReason.REPEATED_COUNTER, track, codec.kind)
+                return self._reject(RejectReason.REPEATED_COUNTER, track, kind)
             if step > self.max_counter_jump:
-                return self._reject(RejectReason.STALE_COUNTER, track, codec.kind)
+                return self._reject(RejectReason.STALE_COUNTER, track, kind)
             if step > 1:
                 track.gaps += 1
                 track.lost += step - 1
         track.counter = counter
         track.last_fresh_at = received_at
 
-        if codec.validity is not None and values[codec.validity] == 0:
+        validity = plan.validity_shift
+        if validity is not None and not (word >> validity) & 1:
             track.last_invalid_at = received_at
-            return self._reject(RejectReason.INVALID_FLAG, track, codec.kind, fresh=True)
-        for name, sig in codec.signals.items():
-            value = values[name]
-            if sig.choices is not None:
-                if value not in sig.choices:
-                    return self._reject(RejectReason.OUT_OF_RANGE, track, codec.kind, fresh=True)
-            elif not sig.raw_lo <= value <= sig.raw_hi:
-                return self._reject(RejectReason.OUT_OF_RANGE, track, codec.kind, fresh=True)
+            return self._reject(RejectReason.INVALID_FLAG, track, kind, fresh=True)
+        for shift, mask, sign, lo, hi, choices in plan.ranged:
+            value = (((word >> shift) & mask) ^ sign) - sign  # _field_raw, inlined
+            if value not in choices if choices is not None else not lo <= value <= hi:
+                return self._reject(RejectReason.OUT_OF_RANGE, track, kind, fresh=True)
 
         track.last_outcome = None
         track.last_accepted_at = received_at
         track.accepted += 1
-        return Verdict(_reading(codec.kind, codec, values, received_at), None, codec.kind)
+        return _accepted(plan.build(word, counter, received_at), kind)
 
     def _reject(
         self,
@@ -1321,7 +1538,7 @@ class CanReceiver:
             track.rejected[reason] = track.rejected.get(reason, 0) + 1
             if fresh:
                 track.last_outcome = reason
-        return Verdict(None, reason, kind)
+        return self._rejected[reason, kind]
 
 
 # --------------------------------------------------------------------------------------------
