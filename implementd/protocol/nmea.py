@@ -76,6 +76,8 @@ CORRECTION_AGE_MAX_S: Final = 86_400.0
 SATELLITES_MAX: Final = 999
 SPEED_MAX_MPS: Final = 1000.0
 STATION_ID_MAX_LEN: Final = 16
+_ALTITUDE_LOW, _ALTITUDE_HIGH = ALTITUDE_RANGE_M
+_SEPARATION_LOW, _SEPARATION_HIGH = GEOID_SEPARATION_RANGE_M
 
 
 class FixQuality(IntEnum):
@@ -256,6 +258,11 @@ _SATELLITE_QUALITIES: Final = frozenset(
 )
 
 
+_FIX_QUALITIES: Final = tuple(FixQuality)  # indexed by the value: 0..9, every one a member
+if [q.value for q in _FIX_QUALITIES] != list(range(len(_FIX_QUALITIES))):  # pragma: no cover
+    raise AssertionError("FixQuality values must be 0..9 in order")
+
+
 class _FieldError(Exception):
     """Internal: a field failed; carries the reason (never escapes this module)."""
 
@@ -304,10 +311,11 @@ def _angle(text: str, direction: str, pattern: re.Pattern[str], limit: float, he
     match = pattern.fullmatch(text)
     if match is None:
         raise _FieldError(RejectReason.BAD_FIELD, f"coordinate {text!r} is not d(d)dmm.mmmm")
-    minutes = float(match.group(2))
+    degrees_text, minutes_text = match.groups()
+    minutes = float(minutes_text)
     if minutes >= 60.0:
         raise _FieldError(RejectReason.BAD_FIELD, f"coordinate {text!r} has minutes >= 60")
-    degrees = int(match.group(1)) + minutes / 60.0
+    degrees = int(degrees_text) + minutes / 60.0
     if degrees > limit:
         raise _FieldError(RejectReason.OUT_OF_RANGE, f"coordinate {text!r} beyond {limit} deg")
     if direction == hemi[1]:
@@ -323,8 +331,9 @@ def _utc_seconds(text: str) -> float | None:
     match = _TIME.fullmatch(text)
     if match is None:
         raise _FieldError(RejectReason.BAD_FIELD, f"time {text!r} is not hhmmss.ss")
-    hours, minutes = int(match.group(1)), int(match.group(2))
-    seconds = float(match.group(3))
+    hours_text, minutes_text, seconds_text = match.groups()
+    hours, minutes = int(hours_text), int(minutes_text)
+    seconds = float(seconds_text)
     leap = hours == 23 and minutes == 59 and seconds < 61.0  # 23:59:60.xx is a leap second
     if hours > 23 or minutes > 59 or (seconds >= 60.0 and not leap):
         raise _FieldError(RejectReason.BAD_FIELD, f"time {text!r} is not a UTC time of day")
@@ -360,9 +369,10 @@ def _decode_gga(talker: str, f: list[str], received_at: float) -> GgaFix:
         raise _FieldError(RejectReason.NO_FIX, "quality field is empty")
     if not qual.isdigit() or not qual.isascii():
         raise _FieldError(RejectReason.BAD_FIELD, f"quality {qual!r} is not a digit")
-    if int(qual) > FixQuality.SBAS:
+    code = int(qual)
+    if code > FixQuality.SBAS:
         raise _FieldError(RejectReason.OUT_OF_RANGE, f"quality {qual} is not 0..9")
-    quality = FixQuality(int(qual))
+    quality = _FIX_QUALITIES[code]  # FixQuality(code) without the enum's call
     if quality is FixQuality.INVALID:
         raise _FieldError(RejectReason.NO_FIX, "quality 0 (no fix)")
     lat_text, lon_text = f[_GGA_LAT], f[_GGA_LON]
@@ -387,21 +397,28 @@ def _decode_gga(talker: str, f: list[str], received_at: float) -> GgaFix:
     station = f[_GGA_STATION]
     if len(station) > STATION_ID_MAX_LEN:
         raise _FieldError(RejectReason.BAD_FIELD, f"station id {station!r} is too long")
+    # Positional, in GgaFix's field order (a keyword call of 12 arguments costs more); the
+    # fields are decoded in the same order as before, so the first bad one is still reported.
+    utc_seconds = _utc_seconds(f[_GGA_TIME])
+    altitude = _optional_number(f[_GGA_ALT], "altitude", _ALTITUDE_LOW, _ALTITUDE_HIGH)
+    separation = _optional_number(
+        f[_GGA_SEP], "geoid separation", _SEPARATION_LOW, _SEPARATION_HIGH
+    )
+    hdop = _optional_number(f[_GGA_HDOP], "HDOP", 0.0, HDOP_MAX)
+    age = _optional_number(f[_GGA_AGE], "correction age", 0.0, CORRECTION_AGE_MAX_S)
     return GgaFix(
-        talker=talker,
-        utc_seconds=_utc_seconds(f[_GGA_TIME]),
-        latitude_deg=lat,
-        longitude_deg=lon,
-        altitude_m=_optional_number(f[_GGA_ALT], "altitude", *ALTITUDE_RANGE_M),
-        geoid_separation_m=_optional_number(
-            f[_GGA_SEP], "geoid separation", *GEOID_SEPARATION_RANGE_M
-        ),
-        quality=quality,
-        satellites=satellites,
-        hdop=_optional_number(f[_GGA_HDOP], "HDOP", 0.0, HDOP_MAX),
-        correction_age_s=_optional_number(f[_GGA_AGE], "correction age", 0.0, CORRECTION_AGE_MAX_S),
-        station_id=station or None,
-        received_at=received_at,
+        talker,
+        utc_seconds,
+        lat,
+        lon,
+        altitude,
+        separation,
+        quality,
+        satellites,
+        hdop,
+        age,
+        station or None,
+        received_at,
     )
 
 
@@ -652,6 +669,15 @@ def decode_sentence(
     text = line.rstrip("\r\n")
     if _LINE.fullmatch(text) is None:
         return Rejected(RejectReason.MALFORMED, "not a printable ASCII $-line", "", received_at)
+    return _decode_line(text, received_at)
+
+
+def _decode_line(
+    text: str, received_at: float
+) -> GgaFix | HeadingReading | SpeedReading | Rejected | Ignored:
+    """:func:`decode_sentence` of a line known to match ``_LINE`` without CR/LF: what the
+    framer's buffer always is (it stops a line at '$', CR, LF or any non-printable byte), so
+    the framer does not test it again."""
     star = text.rfind("*")
     if star < 0:
         return Rejected(RejectReason.NO_CHECKSUM, "no *hh checksum", "", received_at)
@@ -699,8 +725,10 @@ _DISCARD: Final = 2  # inside an overlong line: drop until '$' or CR/LF
 _STOP = re.compile(rb"[^\x20-\x23\x25-\x7e]")  # ends or breaks a line: $, CR, LF, non-printable
 _RESYNC = re.compile(rb"[$\r\n]")
 _DOLLAR, _CR, _LF = 0x24, 0x0D, 0x0A
+_TERMINATORS: Final = (_CR, _LF)
 
 _ACCEPTED_KEYS: Final = ("GGA", "HDT", "THS", "VTG", "RMC", "AVR", "HRP")
+_ACCEPTED_KEY: Final = {source: f"accepted.{source}" for source in _ACCEPTED_KEYS}  # per line
 
 
 def _non_terminator_count(segment: bytes) -> int:
@@ -758,7 +786,8 @@ class NmeaReceiver:
                 if start < 0:
                     self._counts["bytes_discarded"] += _non_terminator_count(data[pos:])
                     break
-                if start > pos:
+                # Between two lines usually lies just the LF after the CR that ended the first.
+                if start > pos and not (start == pos + 1 and data[pos] in _TERMINATORS):
                     self._counts["bytes_discarded"] += _non_terminator_count(data[pos:start])
                 buf.clear()
                 buf.append(_DOLLAR)
@@ -784,7 +813,7 @@ class NmeaReceiver:
                 if match is None:
                     break
                 stop = data[end]
-                if stop in (_CR, _LF):
+                if stop in _TERMINATORS:
                     self._emit(events, terminated=True, received_at=received_at)
                     self._state = _HUNT
                     pos = end + 1
@@ -833,7 +862,7 @@ class NmeaReceiver:
             detail = UTF16_HINT if utf16 else "truncated: no terminator and no *hh"
             self._reject(Rejected(RejectReason.MALFORMED, detail, "", received_at))
             return
-        result = decode_sentence(buf.decode("ascii"), received_at)
+        result = _decode_line(buf.decode("ascii"), received_at)
         if isinstance(result, Rejected):
             self._reject(result)
             return
@@ -841,7 +870,7 @@ class NmeaReceiver:
         if isinstance(result, Ignored):
             count_ignored(self._counts, result.sentence_type)
             return
-        self._counts[f"accepted.{result.source}"] += 1
+        self._counts[_ACCEPTED_KEY[result.source]] += 1
         events.append(result)
 
 
