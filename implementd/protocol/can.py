@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from enum import Enum, IntEnum, StrEnum
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, ClassVar, Final, TypeAlias, cast
+from typing import Any, ClassVar, Final, TypeAlias, TypeVar, cast
 
 import can
 import cantools
@@ -937,31 +937,30 @@ def _slot_setters(
     return tuple(vars(cls)[name].__set__ for name in names)
 
 
-_STEERING_SLOTS: Final = _slot_setters(SteeringReading, ("angle", "counter", "received_at"))
-_SPEED_SLOTS: Final = _slot_setters(SpeedReading, ("speed", "counter", "received_at"))
+_ValueReading = TypeVar("_ValueReading", SteeringReading, SpeedReading)
+
+
+def _value_reading_constructor(
+    cls: type[_ValueReading], value_field: str
+) -> Callable[[float, int, float], _ValueReading]:
+    """``cls(value, counter, t)`` for a reading of one value, faster (see above)."""
+    set_value, set_counter, set_t = _slot_setters(cls, (value_field, "counter", "received_at"))
+
+    def construct(value: float, counter: int, t: float) -> _ValueReading:
+        reading: _ValueReading = _new_object(cls)
+        set_value(reading, value)
+        set_counter(reading, counter)
+        set_t(reading, t)
+        return reading
+
+    return construct
+
+
+_steering_reading: Final = _value_reading_constructor(SteeringReading, "angle")
+_speed_reading: Final = _value_reading_constructor(SpeedReading, "speed")
 _ECU_SLOTS: Final = _slot_setters(
     EcuStatus, ("autosteer_available", "override", "fault", "counter", "received_at")
 )
-
-
-def _steering_reading(angle: float, counter: int, t: float) -> SteeringReading:
-    """``SteeringReading(angle, counter, t)``, faster (see above)."""
-    reading: SteeringReading = _new_object(SteeringReading)
-    set_angle, set_counter, set_t = _STEERING_SLOTS
-    set_angle(reading, angle)
-    set_counter(reading, counter)
-    set_t(reading, t)
-    return reading
-
-
-def _speed_reading(speed: float, counter: int, t: float) -> SpeedReading:
-    """``SpeedReading(speed, counter, t)``, faster (see above)."""
-    reading: SpeedReading = _new_object(SpeedReading)
-    set_speed, set_counter, set_t = _SPEED_SLOTS
-    set_speed(reading, speed)
-    set_counter(reading, counter)
-    set_t(reading, t)
-    return reading
 
 
 def _ecu_status(available: bool, override: bool, fault: bool, counter: int, t: float) -> EcuStatus:
