@@ -778,22 +778,26 @@ class NmeaReceiver:
         """Consume a chunk; return the events of the lines it completed, in order."""
         events: list[NmeaEvent] = []
         buf = self._buf
+        counts = self._counts
+        state = self._state  # kept in a local while the chunk is read; stored back at the end
         n = len(data)
         pos = 0
         while pos < n:
-            if self._state == _HUNT:
+            if state == _HUNT:
                 start = data.find(b"$", pos)
                 if start < 0:
-                    self._counts["bytes_discarded"] += _non_terminator_count(data[pos:])
+                    # Usually all that is left is the LF after the CR that ended a line.
+                    if not (pos == n - 1 and data[pos] in _TERMINATORS):
+                        counts["bytes_discarded"] += _non_terminator_count(data[pos:])
                     break
-                # Between two lines usually lies just the LF after the CR that ended the first.
+                # Between two lines, likewise, usually just that LF.
                 if start > pos and not (start == pos + 1 and data[pos] in _TERMINATORS):
-                    self._counts["bytes_discarded"] += _non_terminator_count(data[pos:start])
+                    counts["bytes_discarded"] += _non_terminator_count(data[pos:start])
                 buf.clear()
                 buf.append(_DOLLAR)
-                self._state = _LINE_STATE
+                state = _LINE_STATE
                 pos = start + 1
-            elif self._state == _LINE_STATE:
+            elif state == _LINE_STATE:
                 match = _STOP.search(data, pos)
                 end = n if match is None else match.start()
                 if len(buf) + (end - pos) > self.max_line_length:
@@ -805,9 +809,9 @@ class NmeaReceiver:
                             received_at,
                         )
                     )
-                    self._counts["bytes_discarded"] += len(buf)
+                    counts["bytes_discarded"] += len(buf)
                     buf.clear()
-                    self._state = _DISCARD
+                    state = _DISCARD
                     continue
                 buf += data[pos:end]
                 if match is None:
@@ -815,7 +819,7 @@ class NmeaReceiver:
                 stop = data[end]
                 if stop in _TERMINATORS:
                     self._emit(events, terminated=True, received_at=received_at)
-                    self._state = _HUNT
+                    state = _HUNT
                     pos = end + 1
                 elif stop == _DOLLAR:
                     self._emit(events, terminated=False, received_at=received_at)
@@ -826,18 +830,19 @@ class NmeaReceiver:
                     # "$" then NUL is how UTF-16 text ("$\0G\0", "\0$\0G") frames: say so
                     utf16 = stop == 0 and len(buf) == 1
                     if utf16:
-                        self._counts["nul_after_dollar"] += 1
+                        counts["nul_after_dollar"] += 1
                     self._emit(events, terminated=False, received_at=received_at, utf16=utf16)
-                    self._state = _HUNT
+                    state = _HUNT
                     pos = end
             else:  # _DISCARD
                 match = _RESYNC.search(data, pos)
                 end = n if match is None else match.start()
-                self._counts["bytes_discarded"] += end - pos
+                counts["bytes_discarded"] += end - pos
                 if match is None:
                     break
-                self._state = _HUNT  # HUNT starts a new line at '$' or skips the CR/LF
+                state = _HUNT  # HUNT starts a new line at '$' or skips the CR/LF
                 pos = end
+        self._state = state
         return events
 
     def flush(self, received_at: float) -> list[NmeaEvent]:
