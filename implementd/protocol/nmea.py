@@ -258,7 +258,10 @@ _SATELLITE_QUALITIES: Final = frozenset(
 )
 
 
-_FIX_QUALITIES: Final = tuple(FixQuality)  # indexed by the value: 0..9, every one a member
+# Indexed by the value: 0..9, every one a member. The members the decoder compares with are
+# module constants: an enum member read as a class attribute costs a lookup of its own.
+_FIX_QUALITIES: Final = tuple(FixQuality)
+_NO_FIX: Final = FixQuality.INVALID
 if [q.value for q in _FIX_QUALITIES] != list(range(len(_FIX_QUALITIES))):  # pragma: no cover
     raise AssertionError("FixQuality values must be 0..9 in order")
 
@@ -370,10 +373,10 @@ def _decode_gga(talker: str, f: list[str], received_at: float) -> GgaFix:
     if not qual.isdigit() or not qual.isascii():
         raise _FieldError(RejectReason.BAD_FIELD, f"quality {qual!r} is not a digit")
     code = int(qual)
-    if code > FixQuality.SBAS:
+    if code >= len(_FIX_QUALITIES):  # > FixQuality.SBAS
         raise _FieldError(RejectReason.OUT_OF_RANGE, f"quality {qual} is not 0..9")
     quality = _FIX_QUALITIES[code]  # FixQuality(code) without the enum's call
-    if quality is FixQuality.INVALID:
+    if quality is _NO_FIX:
         raise _FieldError(RejectReason.NO_FIX, "quality 0 (no fix)")
     lat_text, lon_text = f[_GGA_LAT], f[_GGA_LON]
     if not lat_text or not lon_text:
