@@ -16,7 +16,7 @@ import can
 import numpy as np
 import pytest
 
-from implementd.core.connection import CanInputs, Connection, Snapshot
+from implementd.core.connection import CanInputs, Connection, Snapshot, supervisor_inputs
 from implementd.core.estimation import Pose2D
 from implementd.core.inputs import InputKind
 from implementd.core.path import Path
@@ -316,6 +316,51 @@ def test_each_snapshot_field_holds_its_own_value(world: Callable[..., World]) ->
     )
     assert inputs.encoder_at == inputs.speed_at == inputs.ecu_at == 1.2
     assert (inputs.fix_quality, inputs.gnss_at) == (4, w.core.estimator.gnss_at)
+
+
+def _inputs_from_pieces(w: World, snap: Snapshot) -> SupervisorInputs:
+    """What supervisor_inputs() (the simulator's mapping) makes of this tick's pieces."""
+    core = w.core
+    status = core.vehicle.input_status
+    encoder = status(InputKind.STEERING)
+    can_side = CanInputs(
+        encoder.fresh_at,
+        encoder.value_ok,  # the peer's encoder is plausible
+        status(InputKind.SPEED).accepted_at,
+        core.config.can.speed_from_can,
+        status(InputKind.READINESS).accepted_at,
+        True,  # the peer's ECU: available, no override, no fault
+        False,
+        False,
+        core.bus_health.state,
+        core.bus_health.last_send_failure_at,
+    )
+    return supervisor_inputs(
+        core.estimator,
+        snap.law_tick,
+        can_side,
+        path_loaded=core.controller is not None,
+        h5_ok=core.controller is not None and core.controller.h5_ok(),
+    )
+
+
+def test_the_tick_gives_the_supervisor_what_supervisor_inputs_maps(
+    world: Callable[..., World],
+) -> None:
+    # The tick builds SupervisorInputs by position from the values it flattened for the
+    # snapshot; the simulator maps a controller result with supervisor_inputs(). One mapping:
+    # the same inputs, with a law command and without a controller result.
+    w = world(lateral=0.2).engaged()
+    snap = w.step(1.2)
+    assert snap.law_tick is not None and snap.law_tick.command is not None
+    assert w.core.supervisor.last_inputs == _inputs_from_pieces(w, snap)
+    w.side.set_silent(MessageKind.STEER_ANGLE_SENSOR, True)
+    ticks = w.run(1.22, 1.4)
+    snap = ticks[-1]
+    assert snap.law_tick is None and snap.measured_angle is None
+    inputs = w.core.supervisor.last_inputs
+    assert inputs is not None and inputs.lateral is None
+    assert inputs == _inputs_from_pieces(w, snap)
 
 
 def test_can_inputs_are_supervisor_inputs_fields_in_order() -> None:

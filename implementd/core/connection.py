@@ -65,6 +65,7 @@ import can
 from implementd.core.controller import Controller, ControlSettings, TickResult
 from implementd.core.estimation import (
     EstimatorConfig,
+    Pose2D,
     PoseEstimate,
     PoseEstimator,
     antenna_from_rear_axle,
@@ -124,6 +125,24 @@ _SLIDING_STATE: Final[Mapping[ObserverState, str]] = MappingProxyType(
 _COMPENSATION: Final[Mapping[Compensation, str]] = MappingProxyType(
     {form: form.value for form in Compensation}
 )
+# Enum members the tick reads, bound once: an enum class attribute costs ~0.17 us a read on
+# CPython 3.11 (EnumType lookup), a module global ~0.01 us (docs/performance.md).
+_STEERING: Final = InputKind.STEERING
+_SPEED: Final = InputKind.SPEED
+_READINESS: Final = InputKind.READINESS
+_LAW: Final = CommandKind.LAW
+_HOLD: Final = CommandKind.HOLD
+_IDLE: Final = ObserverState.IDLE
+_SPEED_TOO_LOW: Final = CannotCommand.SPEED_TOO_LOW
+
+
+class _InForce(NamedTuple):
+    """What a tick reads that changes only with the settings or the path (between ticks)."""
+
+    controller: Controller | None
+    settings: ControlSettings
+    h5_ok: bool  # the controller's h5_ok() (False without a path); computed once per change
+    path: Path | None
 
 
 class Snapshot(NamedTuple):
@@ -310,7 +329,7 @@ def law_refusal(cannot: CannotCommand | None, sliding_fault: str | None) -> tupl
     estimate is a fault, never a command, core.sliding), is the reason of a fault. Shared by
     :meth:`Connection.tick` and the offline simulator (one mapping, one supervisor).
     """
-    if cannot is CannotCommand.SPEED_TOO_LOW:
+    if cannot is _SPEED_TOO_LOW:
         return sliding_fault, True
     if cannot is not None:
         return cannot.value, False
@@ -397,6 +416,7 @@ class Connection:
         self._status_period = period
         self._next_status_at: float | None = None
         self._last: Snapshot | None = None
+        self._in_force = _InForce(None, self._settings, False, None)
         if path is not None:
             self.load_path(path)
 
@@ -428,6 +448,7 @@ class Connection:
         )
         self.estimator.invalidate()
         self._jumped = False
+        self._settings_changed()
 
     def unload_path(self) -> None:
         """Drop the path (between ticks): no_path until one is loaded."""
@@ -435,11 +456,22 @@ class Connection:
         self._datum = None
         self.estimator.invalidate()
         self._jumped = False
+        self._settings_changed()
 
     def apply_settings(self, settings: ControlSettings) -> None:
         self._settings = settings
         if self.controller is not None:
             self.controller.apply(settings)
+        self._settings_changed()
+
+    def _settings_changed(self) -> None:
+        controller = self.controller
+        self._in_force = _InForce(
+            controller,
+            self._settings,
+            controller.h5_ok() if controller is not None else False,
+            controller.path if controller is not None else None,
+        )
 
     # -- inputs ---------------------------------------------------------------------------------
 
@@ -610,74 +642,99 @@ class Connection:
 
     def tick(self, now: float) -> Snapshot:
         """Decide for ``now``: the frames to send and everything the decision was made from."""
+        # The hot path (100 Hz): the helpers above (measured_angle, estimate,
+        # _heading_uncertain) are written out here, named tuples are unpacked by position and
+        # what changes only with the settings or the path is read from _in_force.
         self._ticks += 1
         steering = self._steering
-        measured = self.measured_angle(now)
-        estimate = self.estimate(now)
+        steering_angle = measured = None
+        if steering is not None:
+            steering_angle = steering.angle
+            if not now - steering.received_at > self._encoder_max_age:
+                measured = steering_angle
+        can_speed = self._speed
+        estimator = self.estimator
+        estimate = estimator.predict(
+            now,
+            steering_angle=steering_angle,
+            can_speed=None if can_speed is None else can_speed.speed,
+        )
+        controller, settings, h5_ok, path = self._in_force
+        sliding = self.sliding
+        pose: Pose2D | None = None
+        x: float | None = None
+        y = yaw = est_speed = age = None
         if estimate is not None:
             self._jumped = False
-        controller = self.controller
-        result: TickResult | None = None
-        sliding = self.sliding
-        if estimate is not None and estimate.speed is not None and measured is not None:
-            sliding.predict(estimate.speed, measured, now)
+            pose, est_speed, _, _, epoch = estimate
+            x, y, yaw, age = pose.x, pose.y, pose.yaw, now - epoch.valid_at  # age: at is now
+            if est_speed is not None and measured is not None:
+                sliding.predict(est_speed, measured, now)
         slip = sliding.estimate()
-        if controller is not None and estimate is not None and measured is not None:
-            speed = estimate.speed if estimate.speed is not None else 0.0
-            result = controller.tick(estimate.pose, speed, measured, slip)
+        result: TickResult | None = None
+        if controller is not None and pose is not None and measured is not None:
+            speed = est_speed if est_speed is not None else 0.0
+            result = controller.tick(pose, speed, measured, slip)
         # Flattened once, here: every consumer reads the snapshot's fields.
         match: PathMatch | None = None
         command: SteeringCommand | None = None
         tool = law_tool = None
-        if result is not None:
-            match, command = result.match, result.command
-            tool, law_tool = result.tool_lateral, result.law_tool_lateral
+        compensation = "off"
         s = lateral = angular = curvature = curvature_rate = None
         path_status: MatchStatus | None = None
-        if match is not None:
-            s, lateral, angular = match.s, match.lateral, match.angular
-            curvature, curvature_rate, path_status = (
-                match.curvature,
-                match.curvature_rate,
-                match.status,
-            )
         law_angle = law_unsaturated = None
         saturated: bool | None = None
         cannot: CannotCommand | None = None
-        if command is not None:
-            law_angle, law_unsaturated = command.angle, command.unsaturated
-            saturated, cannot = command.saturated, command.cannot_command
-        fault = slip.fault if self._settings.slip_compensation else None
+        if result is not None:
+            match, _, _, command, _, form, _, _ = result
+            tool, law_tool = result.tool_lateral, result.law_tool_lateral
+            compensation = _COMPENSATION[form]
+            if match is not None:
+                s, lateral, angular = match.s, match.lateral, match.angular
+                curvature, curvature_rate, path_status = (
+                    match.curvature,
+                    match.curvature_rate,
+                    match.status,
+                )
+            if command is not None:
+                law_angle, law_unsaturated = command.angle, command.unsaturated
+                saturated, cannot = command.saturated, command.cannot_command
+        fault = slip.fault if settings.slip_compensation else None
         vehicle = self.vehicle
-        encoder = vehicle.input_status(InputKind.STEERING)
+        input_status = vehicle.input_status
+        encoder = input_status(_STEERING)
         ecu = self._ecu
         available = override = ecu_fault = False
         if ecu is not None:
             available, override, ecu_fault = ecu.autosteer_available, ecu.override, ecu.fault
         health = self.bus_health
-        h5_ok = controller.h5_ok() if controller is not None else False
-        estimator = self.estimator
-        can_side = CanInputs(
+        can_state = health.state
+        law_reason, speed_too_low = law_refusal(cannot, None if fault is None else fault.value)
+        # The mapping of supervisor_inputs() (the simulator's; the same inputs, tested), from
+        # the values flattened above: by position, in SupervisorInputs' order.
+        inputs = SupervisorInputs(
+            estimator.gnss_at,  # gnss_at
+            estimator.fix_quality,  # fix_quality
+            estimator.heading_at,  # heading_at
             encoder.fresh_at,  # encoder_at
             encoder.value_ok and not self._steering_implausible,  # encoder_valid
-            vehicle.input_status(InputKind.SPEED).accepted_at,  # speed_at
+            input_status(_SPEED).accepted_at,  # speed_at
             self._speed_from_can,  # speed_from_can
-            vehicle.input_status(InputKind.READINESS).accepted_at,  # ecu_at
+            input_status(_READINESS).accepted_at,  # ecu_at
             available,  # autosteer_available
             override,  # ecu_override
             ecu_fault,  # ecu_fault
-            health.state,  # can_state
+            can_state,  # can_state
             health.last_send_failure_at,  # can_send_failed_at
-        )
-        inputs = supervisor_inputs(
-            estimator,
-            result,
-            can_side,
-            path_loaded=controller is not None,
-            sliding_fault=None if fault is None else fault.value,
-            h5_ok=h5_ok,
-            heading_uncertain=self._heading_uncertain(),
-            position_jump=self._jumped,
+            controller is not None,  # path_loaded
+            path_status,  # path_status
+            lateral,  # lateral
+            tool,  # tool_lateral
+            law_reason,  # law_cannot_command
+            speed_too_low,  # law_speed_too_low
+            h5_ok,  # h5_ok
+            self._motion is not None and self._heading_uncertain(),  # heading_uncertain
+            self._jumped,  # position_jump
         )
         decision = self.supervisor.step(inputs, now)
         # Disabled frames carry the measured angle; once the encoder is stale, the last one it
@@ -685,14 +742,14 @@ class Connection:
         if measured is not None:
             angle = measured
         else:
-            angle = steering.angle if steering is not None else 0.0
+            angle = steering_angle if steering_angle is not None else 0.0
         enabled = False
         kind = decision.command
-        if kind is CommandKind.LAW:
+        if kind is _LAW:
             if law_angle is not None:
                 angle, enabled = law_angle, True
             self._hold_angle = None
-        elif kind is CommandKind.HOLD:
+        elif kind is _HOLD:
             if self._hold_angle is None:
                 self._hold_angle = angle
             angle, enabled = self._hold_angle, True
@@ -700,21 +757,16 @@ class Connection:
             self._hold_angle = None
         frames = self._command_frames(angle, enabled, now)
         faults = decision.faults
-        first_fault = first_root(faults)
-        settings = self._settings
-        if self._status_due(now):
-            frames = frames + self._status_frames(decision.mode, first_fault, tool, settings)
-        x: float | None = None
-        y = yaw = est_speed = age = None
-        if estimate is not None:
-            pose = estimate.pose
-            x, y, yaw, est_speed, age = pose.x, pose.y, pose.yaw, estimate.speed, estimate.age
+        first_fault = first_root(faults) if faults else None
+        mode = decision.mode
+        if self._status_period is not None and self._status_due(now):
+            frames = frames + self._status_frames(mode, first_fault, tool, settings)
         state = slip.state
-        idle = state is ObserverState.IDLE
+        idle = state is _IDLE
         snapshot = Snapshot(
             decision.at,  # at
             frames,  # frames
-            decision.mode,  # mode
+            mode,  # mode
             faults,  # faults
             first_fault,  # first_fault
             decision.law_reason,  # law_reason
@@ -745,7 +797,7 @@ class Connection:
             saturated,  # saturated
             cannot,  # cannot_command
             h5_ok,  # h5_ok
-            health.state,  # can_state
+            can_state,  # can_state
             self._ticks,  # ticks
             estimator.epochs_paired,  # epochs
             sum(vehicle.rejections.values()) + health.error_frames,  # can_rejected
@@ -753,15 +805,11 @@ class Connection:
             None if idle else slip.beta_rear,  # beta_rear
             None if idle else slip.beta_front,  # beta_front
             _SLIDING_STATE[state],  # sliding_state
-            _COMPENSATION[result.compensation] if result is not None else "off",  # compensation
+            compensation,  # compensation
             settings,  # settings
             result,  # law_tick
-            controller.path if controller is not None else None,  # path
-            (  # segment
-                controller.path.segment_name_at(s)
-                if controller is not None and s is not None
-                else None
-            ),
+            path,  # path
+            None if path is None or s is None else path.segment_name_at(s),  # segment
         )
         self._last = snapshot
         return snapshot

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import NamedTuple
+from typing import Final, NamedTuple
 
 from implementd.core.estimation import Pose2D
 from implementd.core.geometry import ImplementGeometry, tool_point
@@ -42,6 +42,7 @@ from implementd.core.laws import (
     SteeringCommand,
     SteeringLimits,
     ToolErrorSource,
+    compute_command,
 )
 from implementd.core.mpc import MpcGains, MpcLaw
 from implementd.core.path import Path, PathMatch, PathTracker
@@ -61,6 +62,12 @@ from implementd.core.sliding_laws import (
     select_sliding,
 )
 from implementd.core.states import MatchStatus
+
+# Enum members read every tick, bound once: an enum class attribute costs ~0.17 us a read on
+# CPython 3.11 (EnumType lookup), a module global ~0.01 us (docs/performance.md).
+_ON_PATH: Final = MatchStatus.ON_PATH
+_PREDICTIVE: Final = LawName.PREDICTIVE
+_PLAIN: Final[tuple[None, Compensation]] = (None, Compensation.OFF)
 
 
 @dataclass(frozen=True, slots=True)
@@ -110,9 +117,10 @@ class TickResult(NamedTuple):
         end. With ``"exact"`` the law's y_T *is* T's projection, so the two agree.
         """
         tool_match = self.tool_match
-        if tool_match is not None and tool_match.status is MatchStatus.ON_PATH:
+        if tool_match is not None and tool_match.status is _ON_PATH:
             return tool_match.lateral
-        law = self.law_tool_lateral
+        command = self.command  # law_tool_lateral, written out (read twice a tick)
+        law = None if command is None else command.diagnostics.tool_lateral
         if law is not None:
             return law
         return None if tool_match is None else tool_match.lateral
@@ -149,6 +157,7 @@ class Controller:
         self._tightest = tightest(path)
         self._h5 = h5_policy(settings.law, settings.implement, self._tightest)
         self._geometry = settings.geometry
+        self._plan = _plan(settings)
         self._last_request: float | None = None
         self._mpc: MpcLaw | None = None
 
@@ -188,6 +197,7 @@ class Controller:
             self._h5 = h5_policy(settings.law, settings.implement, self._tightest)
         self._settings = settings
         self._geometry = settings.geometry
+        self._plan = _plan(settings)
 
     def reset(self) -> None:
         """Forget the previous matches (after a re-localisation or a path change)."""
@@ -219,29 +229,27 @@ class Controller:
     ) -> TickResult:
         """One tick; ``sliding`` is the observer's estimate (used only with slip_compensation)."""
         settings = self._settings
-        angles, compensation = select_sliding(settings.slip_compensation, sliding)
-        match = self._tracker.project(pose.x, pose.y, pose.yaw)
-        tool_x, tool_y = tool_point(pose.x, pose.y, pose.yaw, settings.implement)
-        tool_match = self._tool_tracker.project(tool_x, tool_y, pose.yaw)
+        slip_requested, exact_tool_error, uses_preview, mpc = self._plan
+        angles, compensation = select_sliding(True, sliding) if slip_requested else _PLAIN
+        x, y, yaw = pose.x, pose.y, pose.yaw
+        match = self._tracker.project(x, y, yaw)
+        tool_x, tool_y = tool_point(x, y, yaw, settings.implement)
+        tool_match = self._tool_tracker.project(tool_x, tool_y, yaw)
         if match is None or match.angular is None:
             return TickResult(match, tool_match, None, None)
         exact_tool = None
-        if settings.tool_error is ToolErrorSource.EXACT:
-            if tool_match is None or tool_match.status is not MatchStatus.ON_PATH:
+        if exact_tool_error:
+            if tool_match is None or tool_match.status is not _ON_PATH:
                 return TickResult(match, tool_match, None, None)
             exact_tool = tool_match.lateral
+        # By position (a named tuple's keywords cost about a microsecond a tick): lateral,
+        # angular, curvature, curvature_rate, tool_lateral; speed, steering_angle.
         deviation = Deviation(
-            lateral=match.lateral,
-            angular=match.angular,
-            curvature=match.curvature,
-            curvature_rate=match.curvature_rate,
-            tool_lateral=exact_tool,
+            match.lateral, match.angular, match.curvature, match.curvature_rate, exact_tool
         )
-        measurement = Measurement(speed=speed, steering_angle=steering_angle)
-        preview = (
-            self.preview(match.s) if settings.law in (LawName.PREDICTIVE, LawName.MPC) else None
-        )
-        if settings.law is LawName.MPC and preview is not None:
+        measurement = Measurement(speed, steering_angle)
+        preview = self.preview(match.s) if uses_preview else None
+        if mpc and preview is not None:
             # The MPC baseline has no sliding model: it runs plain whatever was asked.
             if self._mpc is None or self._mpc.gains != settings.mpc:
                 self._mpc = MpcLaw(settings.mpc)
@@ -258,13 +266,32 @@ class Controller:
                 settings, self._geometry, deviation, measurement, preview, angles
             )
         self._last_request = command.angle
-        if settings.law is LawName.MPC:
+        if mpc:
             return TickResult(
                 match, tool_match, deviation, command, measurement=measurement, preview=preview
             )
         return TickResult(
             match, tool_match, deviation, command, angles, compensation, measurement, preview
         )
+
+
+class _Plan(NamedTuple):
+    """What :meth:`Controller.tick` branches on, from the settings (once per change)."""
+
+    slip_requested: bool  # slip_compensation: select the sliding angles each tick
+    exact_tool_error: bool  # tool_error = "exact": the law gets T's projection as y_T
+    uses_preview: bool  # predictive and mpc sample the path's curvature ahead
+    mpc: bool
+
+
+def _plan(settings: ControlSettings) -> _Plan:
+    law = settings.law
+    return _Plan(
+        settings.slip_compensation,
+        settings.tool_error is ToolErrorSource.EXACT,
+        law in (LawName.PREDICTIVE, LawName.MPC),
+        law is LawName.MPC,
+    )
 
 
 def evaluate_law(
@@ -282,7 +309,7 @@ def evaluate_law(
     ``geometry`` is ``settings.geometry`` (passed in so a tick does not build it again);
     ``sliding`` the angles the law compensates (None: plain form).
     """
-    if settings.law is LawName.PREDICTIVE:
+    if settings.law is _PREDICTIVE:
         # The predictive law carries the extended model itself (beta_R, beta_F inputs).
         slip = None if sliding is None else Sliding(beta_r=sliding.rear, beta_f=sliding.front)
         return predictive(
@@ -293,6 +320,10 @@ def evaluate_law(
             measurement,
             preview,
             sliding=slip,
+        )
+    if sliding is None:  # the plain law, as compute_command_sliding would call it
+        return compute_command(
+            settings.law, deviation, geometry, settings.gains, settings.limits, measurement
         )
     return compute_command_sliding(
         settings.law,

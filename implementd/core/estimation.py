@@ -326,11 +326,11 @@ class PoseEstimator:
         if epoch is None:
             return None
         dt = now - epoch.valid_at
-        if dt < 0.0 or dt > self._config.max_prediction:
+        config = self._config
+        if dt < 0.0 or dt > config.max_prediction:
             return None
-        speed = self.speed(can_speed)
-        steering = steering_angle
+        speed = can_speed if config.speed_from_can else self._fix_speed  # as speed() (per tick)
         pose = epoch.rear_axle
-        if speed is not None and steering is not None and dt > 0.0:
-            pose = propagate(pose, speed, steering, self._config.wheelbase, dt)
-        return PoseEstimate(pose=pose, speed=speed, steering_angle=steering, at=now, epoch=epoch)
+        if speed is not None and steering_angle is not None and dt > 0.0:
+            pose = propagate(pose, speed, steering_angle, config.wheelbase, dt)
+        return PoseEstimate(pose, speed, steering_angle, now, epoch)
