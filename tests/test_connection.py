@@ -211,6 +211,11 @@ def test_error_frames_go_to_bus_health_and_are_counted_once(world: Callable[...,
     assert counters.can_rejected == {"error_frame": 1, "unknown_id": 1}
     assert counters.bus["error_frames"] == 1
     assert snap.can_rejected == 2
+    # The tick recounts the protocol's rejections only after a frame: one rejected frame
+    # alone between two ticks still shows in the next one.
+    assert w.core.tick(1.2 + 2 * PERIOD).can_rejected == 2
+    w.core.on_can_frame(can.Message(arbitration_id=0x7AB, data=bytes(8), is_extended_id=False), 1.3)
+    assert w.core.tick(1.2 + 3 * PERIOD).can_rejected == 3
 
 
 def test_ctrl_status_goes_out_at_the_status_rate_and_carries_the_snapshot(

@@ -412,6 +412,9 @@ class Connection:
             0,
         )
         self._ignored: dict[str, int] = {}
+        # sum(vehicle.rejections.values()), recounted only after a frame was received (the
+        # protocol counts its rejections in receive()); None = to recount.
+        self._rejected: int | None = None
         period = vehicle.status_period
         self._status_period = period
         self._next_status_at: float | None = None
@@ -561,6 +564,7 @@ class Connection:
         if msg.is_error_frame and math.isfinite(at):
             self.bus_health.on_error_frame(msg, at)
             return
+        self._rejected = None  # the protocol may count a rejection: recount at the next tick
         verdict = self.vehicle.receive(msg, at)
         reading = verdict.reading
         if reading is None:
@@ -759,8 +763,16 @@ class Connection:
         faults = decision.faults
         first_fault = first_root(faults) if faults else None
         mode = decision.mode
-        if self._status_period is not None and self._status_due(now):
+        due = self._next_status_at  # _status_due() is False before it: not called then
+        if (
+            self._status_period is not None
+            and not (due is not None and now < due)
+            and self._status_due(now)
+        ):
             frames = frames + self._status_frames(mode, first_fault, tool, settings)
+        rejected = self._rejected
+        if rejected is None:
+            rejected = self._rejected = sum(vehicle.rejections.values())
         state = slip.state
         idle = state is _IDLE
         snapshot = Snapshot(
@@ -800,7 +812,7 @@ class Connection:
             can_state,  # can_state
             self._ticks,  # ticks
             estimator.epochs_paired,  # epochs
-            sum(vehicle.rejections.values()) + health.error_frames,  # can_rejected
+            rejected + health.error_frames,  # can_rejected
             health.sends_failed,  # sends_failed
             None if idle else slip.beta_rear,  # beta_rear
             None if idle else slip.beta_front,  # beta_front
