@@ -357,14 +357,17 @@ def test_the_tick_gives_the_supervisor_what_supervisor_inputs_maps(
     # the same inputs, with a law command and without a controller result.
     w = world(lateral=0.2).engaged()
     snap = w.step(1.2)
-    assert snap.law_tick is not None and snap.law_tick.command is not None
+    assert snap.law_tick is not None
+    assert snap.law_tick.command is not None
     assert w.core.supervisor.last_inputs == _inputs_from_pieces(w, snap)
     w.side.set_silent(MessageKind.STEER_ANGLE_SENSOR, True)
     ticks = w.run(1.22, 1.4)
     snap = ticks[-1]
-    assert snap.law_tick is None and snap.measured_angle is None
+    assert snap.law_tick is None
+    assert snap.measured_angle is None
     inputs = w.core.supervisor.last_inputs
-    assert inputs is not None and inputs.lateral is None
+    assert inputs is not None
+    assert inputs.lateral is None
     assert inputs == _inputs_from_pieces(w, snap)
 
 

@@ -62,6 +62,7 @@ from implementd.core.sliding_laws import (
     select_sliding,
 )
 from implementd.core.states import MatchStatus
+from implementd.core.supervisor import read_only
 
 # Enum members read every tick, bound once: an enum class attribute costs ~0.17 us a read on
 # CPython 3.11 (EnumType lookup), a module global ~0.01 us (docs/performance.md).
@@ -161,13 +162,8 @@ class Controller:
         self._last_request: float | None = None
         self._mpc: MpcLaw | None = None
 
-    @property
-    def path(self) -> Path:
-        return self._path
-
-    @property
-    def settings(self) -> ControlSettings:
-        return self._settings
+    path: Final[Path] = read_only("_path")
+    settings: Final[ControlSettings] = read_only("_settings")
 
     def h5(
         self, implement: ImplementGeometry | None = None, law: LawName | None = None

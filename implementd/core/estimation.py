@@ -48,9 +48,10 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Final, NamedTuple
 
 from implementd.core.angles import wrap_angle
+from implementd.core.supervisor import read_only
 from implementd.errors import ConfigError
 
 
@@ -210,32 +211,20 @@ class PoseEstimator:
         self.positions_unpaired = 0
         self.headings_unpaired = 0
 
-    @property
-    def config(self) -> EstimatorConfig:
-        return self._config
-
-    @property
-    def last_epoch(self) -> Epoch | None:
-        return self._epoch
-
-    @property
-    def gnss_at(self) -> float | None:
-        """Receipt time of the position of the last complete epoch (position + heading).
-
-        GNSS is fresh only when a whole epoch is usable: a GGA with no HDT must not keep the
-        supervisor happy while the pose is dead-reckoned from an older epoch.
-        """
-        return self._gnss_at
-
-    @property
-    def heading_at(self) -> float | None:
-        """Receipt time of the last heading, paired or not."""
-        return self._heading_at
-
-    @property
-    def fix_quality(self) -> int | None:
-        """GGA quality of the last position handed to :meth:`on_position`."""
-        return self._fix_quality
+    config: Final[EstimatorConfig] = read_only("_config")
+    last_epoch: Final[Epoch | None] = read_only("_epoch")
+    gnss_at: Final[float | None] = read_only(
+        "_gnss_at",
+        "Receipt time of the position of the last complete epoch (position + heading).\n\n"
+        "GNSS is fresh only when a whole epoch is usable: a GGA with no HDT must not keep the "
+        "supervisor happy while the pose is dead-reckoned from an older epoch.",
+    )
+    heading_at: Final[float | None] = read_only(
+        "_heading_at", "Receipt time of the last heading, paired or not."
+    )
+    fix_quality: Final[int | None] = read_only(
+        "_fix_quality", "GGA quality of the last position handed to :meth:`on_position`."
+    )
 
     def on_position(self, east: float, north: float, quality: int, received_at: float) -> None:
         """An antenna position (ENU metres at the path's datum) from a GGA."""

@@ -131,8 +131,9 @@ import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 from enum import StrEnum, unique
+from operator import attrgetter
 from types import MappingProxyType
-from typing import Final, NamedTuple
+from typing import Any, Final, NamedTuple
 
 from implementd.core.states import BusState, MatchStatus
 from implementd.errors import ConfigError
@@ -159,8 +160,20 @@ __all__ = [
     "describe_faults",
     "first_root",
     "fix_qualities_at_least",
+    "read_only",
     "root_faults",
 ]
+
+
+def read_only(attribute: str, doc: str | None = None) -> Any:
+    """A read-only view of ``attribute`` (dotted names allowed), for the core's state owners.
+
+    Declared with its type as ``name: Final[T] = read_only("_name")``: mypy then types reads as
+    ``T`` and refuses assignments (Final), and at run time it is a property without a setter
+    (assigning raises AttributeError), as the one-line getters it replaces were. The getter is
+    ``operator.attrgetter`` (C), no slower than a Python ``@property``.
+    """
+    return property(attrgetter(attribute), doc=doc)
 
 
 @unique
@@ -571,6 +584,15 @@ TRANSITIONS: Final[Mapping[tuple[Mode, Event], Mode]] = MappingProxyType(
 _NO_FAULTS: Final[frozenset[Fault]] = frozenset()
 _CLOCK_ONLY: Final = frozenset({Fault.CLOCK})
 _CAN_OK: Final = frozenset({BusState.ERROR_ACTIVE, BusState.ERROR_WARNING})
+# The fault of a CAN state outside _CAN_OK, and of a match status other than ON_PATH; any
+# other value (None, an unknown string) is CAN_STATE_UNKNOWN / OFF_PATH. Looked up by hash and
+# ==, so a plain "bus_off" string is BUS_OFF, as the comparisons these replace had it.
+_CAN_FAULTS: Final[Mapping[BusState | None, Fault]] = MappingProxyType(
+    {BusState.ERROR_PASSIVE: Fault.CAN_ERROR_PASSIVE, BusState.BUS_OFF: Fault.CAN_BUS_OFF}
+)
+_PATH_FAULTS: Final[Mapping[MatchStatus | None, Fault]] = MappingProxyType(
+    {MatchStatus.BEFORE_START: Fault.PATH_BEFORE_START, MatchStatus.AFTER_END: Fault.PATH_AFTER_END}
+)
 
 
 def _fresh(at: float | None, now: float, max_age: float, tolerance: float) -> bool:
@@ -618,42 +640,25 @@ class Supervisor:
 
     # -- state ------------------------------------------------------------------------------
 
-    @property
-    def thresholds(self) -> SupervisorThresholds:
-        return self._th
-
-    @property
-    def mode(self) -> Mode:
-        return self._mode
-
-    @property
-    def faults(self) -> frozenset[Fault]:
-        """Fault conditions found by the last ``step`` (empty before the first)."""
-        return self._faults
-
-    @property
-    def last_inputs(self) -> SupervisorInputs | None:
-        """The inputs of the last :meth:`step` (what requests are re-evaluated against)."""
-        return self._inputs
-
-    @property
-    def last_decision(self) -> SupervisorDecision | None:
-        return self._last_decision
-
-    @property
-    def engaged_since(self) -> float | None:
-        """Time of the accepted engage of the current ENGAGED period, else None."""
-        return self._engaged_since
-
-    @property
-    def fault_since(self) -> float | None:
-        """Time FAULT was entered, while in FAULT, else None."""
-        return self._fault_since
-
-    @property
-    def fix_good_since(self) -> float | None:
-        """Start of the current run of accepted fix quality (the debounce timer), else None."""
-        return self._fix_good_since
+    thresholds: Final[SupervisorThresholds] = read_only("_th")
+    mode: Final[Mode] = read_only("_mode")
+    faults: Final[frozenset[Fault]] = read_only(
+        "_faults", "Fault conditions found by the last ``step`` (empty before the first)."
+    )
+    last_inputs: Final[SupervisorInputs | None] = read_only(
+        "_inputs", "The inputs of the last :meth:`step` (what requests are re-evaluated against)."
+    )
+    last_decision: Final[SupervisorDecision | None] = read_only("_last_decision")
+    engaged_since: Final[float | None] = read_only(
+        "_engaged_since", "Time of the accepted engage of the current ENGAGED period, else None."
+    )
+    fault_since: Final[float | None] = read_only(
+        "_fault_since", "Time FAULT was entered, while in FAULT, else None."
+    )
+    fix_good_since: Final[float | None] = read_only(
+        "_fix_good_since",
+        "Start of the current run of accepted fix quality (the debounce timer), else None.",
+    )
 
     # -- the tick ---------------------------------------------------------------------------
 
@@ -761,12 +766,7 @@ class Supervisor:
             add(Fault.AUTOSTEER_UNAVAILABLE)
         can = x.can_state
         if can not in _CAN_OK:
-            if can == BusState.ERROR_PASSIVE:
-                add(Fault.CAN_ERROR_PASSIVE)
-            elif can == BusState.BUS_OFF:
-                add(Fault.CAN_BUS_OFF)
-            else:
-                add(Fault.CAN_STATE_UNKNOWN)
+            add(_CAN_FAULTS.get(can, Fault.CAN_STATE_UNKNOWN))
         failed = x.can_send_failed_at
         if failed is not None and not t - failed > th.can_send_failure_window:
             add(Fault.CAN_SEND_FAILED)
@@ -776,12 +776,7 @@ class Supervisor:
         else:
             status = x.path_status
             if status != MatchStatus.ON_PATH:
-                if status == MatchStatus.BEFORE_START:
-                    add(Fault.PATH_BEFORE_START)
-                elif status == MatchStatus.AFTER_END:
-                    add(Fault.PATH_AFTER_END)
-                else:
-                    add(Fault.OFF_PATH)
+                add(_PATH_FAULTS.get(status, Fault.OFF_PATH))
             y = x.lateral
             if y is None or not abs(y) <= th.capture_distance:
                 add(Fault.OFF_PATH)
