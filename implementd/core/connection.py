@@ -126,7 +126,7 @@ _COMPENSATION: Final[Mapping[Compensation, str]] = MappingProxyType(
     {form: form.value for form in Compensation}
 )
 # Enum members the tick reads, bound once: an enum class attribute costs ~0.17 us a read on
-# CPython 3.11 (EnumType lookup), a module global ~0.01 us (docs/performance.md).
+# CPython 3.11 (EnumType lookup), a module global ~0.01 us (timeit on this machine).
 _STEERING: Final = InputKind.STEERING
 _SPEED: Final = InputKind.SPEED
 _READINESS: Final = InputKind.READINESS
@@ -137,7 +137,11 @@ _SPEED_TOO_LOW: Final = CannotCommand.SPEED_TOO_LOW
 
 
 class _InForce(NamedTuple):
-    """What a tick reads that changes only with the settings or the path (between ticks)."""
+    """What a tick reads that changes only with the settings or the path (between ticks).
+
+    Rebuilt by load_path, unload_path and apply_settings, the only ways they change (the
+    controller is not to be replaced or re-applied behind the connection's back).
+    """
 
     controller: Controller | None
     settings: ControlSettings

@@ -65,7 +65,7 @@ from implementd.core.states import MatchStatus
 from implementd.core.supervisor import read_only
 
 # Enum members read every tick, bound once: an enum class attribute costs ~0.17 us a read on
-# CPython 3.11 (EnumType lookup), a module global ~0.01 us (docs/performance.md).
+# CPython 3.11 (EnumType lookup), a module global ~0.01 us (timeit on this machine).
 _ON_PATH: Final = MatchStatus.ON_PATH
 _PREDICTIVE: Final = LawName.PREDICTIVE
 _PLAIN: Final[tuple[None, Compensation]] = (None, Compensation.OFF)
@@ -120,8 +120,7 @@ class TickResult(NamedTuple):
         tool_match = self.tool_match
         if tool_match is not None and tool_match.status is _ON_PATH:
             return tool_match.lateral
-        command = self.command  # law_tool_lateral, written out (read twice a tick)
-        law = None if command is None else command.diagnostics.tool_lateral
+        law = self.law_tool_lateral
         if law is not None:
             return law
         return None if tool_match is None else tool_match.lateral
@@ -226,6 +225,7 @@ class Controller:
         """One tick; ``sliding`` is the observer's estimate (used only with slip_compensation)."""
         settings = self._settings
         slip_requested, exact_tool_error, uses_preview, mpc = self._plan
+        # select_sliding(False, ...) is always (None, OFF): only asked when compensating.
         angles, compensation = select_sliding(True, sliding) if slip_requested else _PLAIN
         x, y, yaw = pose.x, pose.y, pose.yaw
         match = self._tracker.project(x, y, yaw)
