@@ -53,6 +53,7 @@ from implementd.core.predictive import (
     predictive,
     preview_window,
 )
+from implementd.core.readonly import read_only
 from implementd.core.selection import H5Policy, h5_policy, tightest
 from implementd.core.sliding import SlidingEstimate
 from implementd.core.sliding_laws import (
@@ -62,7 +63,6 @@ from implementd.core.sliding_laws import (
     select_sliding,
 )
 from implementd.core.states import MatchStatus
-from implementd.core.supervisor import read_only
 
 # Enum members read every tick, bound once: an enum class attribute costs ~0.17 us a read on
 # CPython 3.11 (EnumType lookup), a module global ~0.01 us (timeit on this machine).

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 from typing import Final, NamedTuple
 
 from implementd.core.angles import wrap_angle
-from implementd.core.supervisor import read_only
+from implementd.core.readonly import read_only
 from implementd.errors import ConfigError
 
 

@@ -131,10 +131,10 @@ import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 from enum import StrEnum, unique
-from operator import attrgetter
 from types import MappingProxyType
-from typing import Any, Final, NamedTuple
+from typing import Final, NamedTuple
 
+from implementd.core.readonly import read_only
 from implementd.core.states import BusState, MatchStatus
 from implementd.errors import ConfigError
 
@@ -160,20 +160,8 @@ __all__ = [
     "describe_faults",
     "first_root",
     "fix_qualities_at_least",
-    "read_only",
     "root_faults",
 ]
-
-
-def read_only(attribute: str, doc: str | None = None) -> Any:
-    """A read-only view of ``attribute`` (dotted names allowed), for the core's state owners.
-
-    Declared with its type as ``name: Final[T] = read_only("_name")``: mypy then types reads as
-    ``T`` and refuses assignments (Final), and at run time it is a property without a setter
-    (assigning raises AttributeError), as the one-line getters it replaces were. The getter is
-    ``operator.attrgetter`` (C), no slower than a Python ``@property``.
-    """
-    return property(attrgetter(attribute), doc=doc)
 
 
 @unique
