@@ -199,6 +199,7 @@ TABLES = [
     "logging",
     "state",
     "telemetry",
+    "estimation",
 ]
 
 

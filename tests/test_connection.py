@@ -508,6 +508,40 @@ def test_a_position_jump_is_the_root_of_the_missing_pose_and_its_symptoms(
     assert transition.reason.startswith("fault condition: position_jump (symptoms: off_path")
 
 
+def test_a_gnss_gap_the_supervisor_tolerates_is_dead_reckoned_and_a_longer_one_is_gnss_stale(
+    make_daemon_config: Callable[..., DaemonConfig],
+    vehicle_side: VehicleSide,
+    straight_path: Path,
+) -> None:
+    """Before: with ``supervisor.gnss_late`` 1.0 s (a slow machine's test rig, a receiver with
+    gaps) the pose still aged out 0.5 s after the last epoch (``max_prediction`` had no daemon
+    key): the daemon let go on off_path with no root of its own, GNSS not yet called stale. Now
+    the dead-reckoning limit follows the GNSS limit (1.1 s here) unless configured."""
+    config = make_daemon_config(extra="gnss_late = 1.0\nheading_max_age = 1.1\n")
+    w = World(config, vehicle_side, straight_path).engaged()
+    assert w.core.estimator.config.max_prediction == pytest.approx(1.1)
+    gap = w.run(1.2, 2.0, gnss=False)
+    assert all(s.enabled for s in gap), [s.reasons for s in gap if not s.enabled][:1]
+    assert not any(Fault.OFF_PATH in s.faults for s in gap)
+    longer = w.run(2.0, 2.6, gnss=False)
+    last = longer[-1]
+    assert not last.enabled
+    assert Fault.GNSS_STALE in last.root_faults
+    assert Fault.OFF_PATH not in last.root_faults
+
+
+def test_a_dead_reckoning_limit_below_the_gnss_limit_is_refused(
+    make_daemon_config: Callable[..., DaemonConfig],
+) -> None:
+    with pytest.raises(ConfigError) as refused:
+        make_daemon_config(extra="gnss_late = 1.0\n[estimation]\nmax_prediction = 0.5\n")
+    assert refused.value.key == "estimation.max_prediction"
+    assert "below the GNSS staleness limit 1.1 s" in str(refused.value)
+    kept = make_daemon_config(extra="gnss_late = 0.2\n[estimation]\nmax_prediction = 0.4\n")
+    assert kept.max_prediction == 0.4
+    assert make_daemon_config().max_prediction is None  # the default: max(0.5 s, GNSS limit)
+
+
 def test_encoder_loss_is_the_root_and_the_lost_projection_its_symptom(
     world: Callable[..., World],
 ) -> None:

@@ -69,6 +69,7 @@ from implementd.core.estimation import (
     PoseEstimate,
     PoseEstimator,
     antenna_from_rear_axle,
+    dead_reckoning_limit,
 )
 from implementd.core.geodesy import Datum, geodetic_to_enu
 from implementd.core.inputs import (
@@ -376,6 +377,9 @@ class Connection:
                 lever_arm=config.vehicle.antenna,
                 receiver_latency=config.gnss.receiver_latency,
                 pairing_window=config.gnss.pairing_window,
+                max_prediction=dead_reckoning_limit(
+                    config.max_prediction, config.supervisor.gnss_max_age
+                ),
                 speed_from_can=config.can.speed_from_can,
             )
         )

@@ -33,7 +33,10 @@ to the requested instant with the kinematic bicycle model (H1-H3)
 using the latest measured steering angle delta and speed v, handed in by their owner (both
 change little over the at
 most ``max_prediction`` seconds this covers). The integration is exact for constant inputs
-(motion on a circular arc), so a prediction over 0.1 s adds no discretisation error.
+(motion on a circular arc), so a prediction over 0.1 s adds no discretisation error. A daemon's
+``max_prediction`` is never below the supervisor's GNSS staleness limit
+(:func:`dead_reckoning_limit`): a pose that aged out first would be reported as off_path, not as
+the gnss_stale that caused it.
 
 Speed: from the CAN speed frame when the vehicle provides one; otherwise from successive fixes,
 as the displacement of O along the heading over a baseline of at least ``speed_baseline``
@@ -138,6 +141,28 @@ def propagate(
     )
 
 
+DEFAULT_MAX_PREDICTION = 0.5  # s of dead reckoning when the GNSS limit is shorter
+
+
+def dead_reckoning_limit(configured: float | None, gnss_max_age: float) -> float:
+    """``max_prediction`` (s) for a daemon whose supervisor calls GNSS stale past
+    ``gnss_max_age`` (s): ``configured`` (``[estimation] max_prediction``), or by default the
+    longer of 0.5 s and ``gnss_max_age``, so that every GNSS gap the supervisor tolerates is
+    dead-reckoned and a longer one is reported as gnss_stale, its cause. A configured value below
+    ``gnss_max_age`` is refused: the pose would age out first, and the gap be reported as
+    off_path (a symptom) with no root of its own."""
+    if configured is None:
+        return max(DEFAULT_MAX_PREDICTION, gnss_max_age)
+    if configured < gnss_max_age:
+        raise ConfigError(
+            "estimation.max_prediction",
+            f"{configured:g} s is below the GNSS staleness limit {gnss_max_age:g} s (the GNSS "
+            "period + supervisor.gnss_late): a GNSS gap would end the pose before GNSS is called "
+            "stale and be reported as off_path; raise it or leave it out (default: that limit)",
+        )
+    return configured
+
+
 @dataclass(frozen=True, slots=True)
 class EstimatorConfig:
     """Parameters of :class:`PoseEstimator`; validated on construction."""
@@ -146,7 +171,7 @@ class EstimatorConfig:
     lever_arm: LeverArm = field(default_factory=LeverArm)
     receiver_latency: float = 0.0
     pairing_window: float = 0.05
-    max_prediction: float = 0.5
+    max_prediction: float = DEFAULT_MAX_PREDICTION
     speed_baseline: float = 0.5
     speed_from_can: bool = True
 

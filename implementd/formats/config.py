@@ -17,7 +17,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import ClassVar, TypedDict
 
-from implementd.core.estimation import LeverArm
+from implementd.core.estimation import LeverArm, dead_reckoning_limit
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import (
     BacksteppingGains,
@@ -144,6 +144,8 @@ class DaemonConfig:
     motion_heading: MotionHeadingConfig | None = None
     sliding: SlidingObserverConfig | None = None  # [sliding]; None: the defaults
     isobus: IsobusSettings = field(default_factory=IsobusSettings)
+    # [estimation] max_prediction (s); None: core.estimation.dead_reckoning_limit's default
+    max_prediction: float | None = None
 
     @property
     def sliding_observer(self) -> SlidingObserverConfig:
@@ -326,11 +328,20 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
         status_timeout=isobus.status_timeout if can.protocol == "isobus" else None,
     )
     sliding = parse_sliding(root.table("sliding"), vehicle.wheelbase) if "sliding" in root else None
+    et = root.table("estimation")
+    max_prediction = (
+        et.number("max_prediction", low=0.01, high=5.0, unit="s")
+        if "max_prediction" in et
+        else None
+    )
+    dead_reckoning_limit(max_prediction, supervisor.gnss_max_age)  # refuses one below GNSS's
+    et.finish()
     lt = root.table("logging")
     summary = lt.number("summary_interval", 1.0, low=0.1, high=3600.0, unit="s")
     log_level = lt.string("level", choices=LOG_LEVELS) if "level" in lt else None
     lt.finish()
     return DaemonConfig(
+        max_prediction=max_prediction,
         sliding=sliding,
         source=root.origin,
         gnss=gnss,

@@ -212,7 +212,7 @@ def simulate(
             lever_arm=sensors.antenna,
             speed_from_can=True,
             receiver_latency=scenario.receiver_latency,
-            max_prediction=daemon.max_prediction,
+            max_prediction=daemon.prediction_limit(sensors.gnss_rate),
         )
     )
     compensate = (

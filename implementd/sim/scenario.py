@@ -31,6 +31,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from implementd.core.estimation import dead_reckoning_limit
 from implementd.core.geometry import ImplementGeometry
 from implementd.core.laws import Gains, LawName
 from implementd.core.path import Path
@@ -38,7 +39,7 @@ from implementd.core.selection import Tightest, refusals, tightest
 from implementd.core.sliding import SlidingObserverConfig
 from implementd.core.stability import DEFAULT_MIN_DAMPING
 from implementd.core.supervisor import SupervisorThresholds, fix_qualities_at_least
-from implementd.errors import ScenarioError
+from implementd.errors import ConfigError, ScenarioError
 from implementd.formats.config import (
     ControlConfig,
     parse_sliding,
@@ -164,16 +165,21 @@ class DaemonLimits:
     ``gnss_late`` (s past the expected epoch), ``min_fix_quality``, ``fix_debounce`` (s),
     ``heading_max_age`` (s), ``max_tool_error`` (m, |y_T|) and ``capture_distance`` (m, |y|)
     as the daemon's ``[supervisor]`` keys of the same names (defaults the daemon's);
-    ``max_prediction`` (s) as the estimator's dead-reckoning limit (``[estimation]``).
+    ``max_prediction`` (s) as the estimator's dead-reckoning limit (``[estimation]``; None: the
+    daemon's default, :func:`~implementd.core.estimation.dead_reckoning_limit`).
     """
 
     gnss_late: float = 0.150
     min_fix_quality: int = 4
-    max_prediction: float = 0.5
+    max_prediction: float | None = None
     fix_debounce: float = 2.0
     heading_max_age: float = 0.3
     max_tool_error: float = 0.5
     capture_distance: float = 1.0
+
+    def prediction_limit(self, gnss_rate: float) -> float:
+        """The estimator's ``max_prediction`` as the daemon would run it (s)."""
+        return dead_reckoning_limit(self.max_prediction, 1.0 / gnss_rate + self.gnss_late)
 
     def thresholds(self, gnss_rate: float) -> SupervisorThresholds:
         """The supervisor's thresholds for a receiver at ``gnss_rate`` Hz (others: defaults)."""
@@ -433,6 +439,10 @@ def load_scenario(file: str | FilePath, *, check_runs: bool = True) -> Scenario:
 
     sliding = _read_sliding(root.table("sliding"), vehicle.wheelbase)
     daemon = _read_daemon(root)
+    try:
+        daemon.prediction_limit(sensors.gnss_rate)
+    except ConfigError as err:  # refused as the daemon's configuration would refuse it
+        raise ScenarioError(err.key, err.reason) from err
     judging = _read_judging(root)
     events = _read_events(root)
 
@@ -619,7 +629,11 @@ def _read_daemon(root: Table) -> DaemonLimits:
         gnss_late=sup.number("gnss_late", 0.150, low=0.0, low_open=True, high=10.0, unit="s"),
         min_fix_quality=sup.integer("min_fix_quality", 4, low=1, high=5),
         fix_debounce=sup.number("fix_debounce", 2.0, low=0.0, low_open=True, high=60.0, unit="s"),
-        max_prediction=est.number("max_prediction", 0.5, low=0.01, high=5.0, unit="s"),
+        max_prediction=(
+            est.number("max_prediction", low=0.01, high=5.0, unit="s")
+            if "max_prediction" in est
+            else None
+        ),
         heading_max_age=sup.number("heading_max_age", 0.3, low=0.001, high=10.0, unit="s"),
         max_tool_error=sup.number("max_tool_error", 0.5, low=0.001, high=50.0, unit="m"),
         capture_distance=sup.number("capture_distance", 1.0, low=0.001, high=50.0, unit="m"),
