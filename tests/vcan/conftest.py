@@ -81,8 +81,9 @@ _SYNC_TAG = b"\xc4\xd5"  # first two data bytes of a sync frame
 
 # The time limits below and in the suite's modules were set for a guest about TUNED_SLOWNESS
 # times slower than the host (emulated, on an otherwise idle machine). SCALE stretches them by
-# how much slower the guest is now: the median of a fixed CPU-bound loop here against the host's
-# best figure for it, which scripts/vcan-suite measures before booting the guest and hands in
+# how much slower the guest is now: the median wall-clock time of a fixed CPU-bound loop here
+# against the host's best CPU time for it (its speed whatever the load: see calibration.py),
+# which scripts/vcan-suite measures before booting the guest and hands in
 # (IMPLEMENTD_VCAN_HOST_CALIBRATION). Never below 1; 1 without a host figure (on the host).
 TUNED_SLOWNESS = 13.0
 HOST_CALIBRATION_VAR = "IMPLEMENTD_VCAN_HOST_CALIBRATION"
@@ -100,7 +101,7 @@ def _measure_scale() -> tuple[float, str]:
     slowness = here / host_s
     scale = max(1.0, slowness / TUNED_SLOWNESS)
     return scale, (
-        f"calibration loop {here * 1e3:.0f} ms here, {host_s * 1e3:.0f} ms on the host: "
+        f"calibration loop {here * 1e3:.0f} ms here, {host_s * 1e3:.0f} ms of CPU on the host: "
         f"{slowness:.1f}x slower (limits set for {TUNED_SLOWNESS:g}x), time limits x{scale:.2f}"
     )
 

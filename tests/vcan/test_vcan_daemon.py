@@ -11,7 +11,9 @@ driven and observed over its control socket (a tiny JSON client below) and throu
 Rates suit the emulated guest, about 13x slower than the host and shared by three Python
 processes: the daemon at 10 Hz, the simulator (``live_sim.py``: ``implementd sim --live``'s
 LiveVehicle with its rates as options) at a fifth of its defaults, GNSS at 5 Hz, walking pace
-on a long straight, staleness thresholds of about 2 s.
+on a long straight, staleness thresholds of about 2 s. In a slower guest (SCALE > 1: a loaded
+host) the control and sensor rates and the speed go down together (SLOW_MOTION) and the
+thresholds up (STALE).
 
 What the kernel does with the daemon's socket
 ---------------------------------------------
@@ -27,12 +29,17 @@ CAN_ERR_FLAG) pass the error filter and drive bus-health monitoring.
 Counters and the live stream
 ----------------------------
 The simulator keeps sending every ID the daemon receives, so an injected frame's counter
-races the real sender's. For the counter and range cases the simulator is frozen (SIGSTOP)
-for a fraction of a second: candump then shows its last counter p exactly, and one
+races the real sender's. For the counter and range cases the simulator's VEHICLE_SPEED frames
+are cut for a fraction of a second (SIGUSR1 to ``live_sim.py``, which then sends a marker
+frame; SIGUSR2 restores them): candump then shows its last counter p exactly, and one
 ``canplayer`` run replays a sequence whose outcome does not depend on timing: p+1 (accepted:
 in sequence, or resynchronised after the pause), p+1 again (repeated), p-3 (stale), p+2 with an
 out-of-range value, then valid frames up to p, so the simulator's next frame, p+1, is in
-sequence again. The pause is far below the daemon's staleness thresholds, so it stays engaged.
+sequence again. The cut is far below the daemon's speed staleness threshold, and GNSS, encoder
+and ECU status go on meanwhile, so it stays engaged. (The whole simulator used to be frozen
+with SIGSTOP: that also stopped the GNSS epochs, and in a guest slow enough for the freeze to
+outlast the daemon's dead reckoning, 0.5 s after the last epoch, the pose was gone and the
+daemon faulted on off_path.)
 """
 
 from __future__ import annotations
@@ -72,7 +79,6 @@ from implementd.protocol.can import (
 )
 
 from .conftest import (
-    CAN_EFF_FLAG,
     ENV_VAR,
     SCALE,
     WAIT,
@@ -80,30 +86,44 @@ from .conftest import (
     CandumpFrame,
     VcanLink,
     _problem,
-    _raw_send,
 )
+from .live_sim import CUT_MARKER_DATA, CUT_MARKER_ID
 
 # The module's first test also starts both processes (up to STARTUP s in a loaded guest)
 pytestmark = pytest.mark.timeout(600 * SCALE)
 
 REPO = Path(__file__).resolve().parents[2]
 DBC = REPO / "dbc" / "implementd.dbc"
-SPEED = 0.5  # m/s
-CONTROL_RATE = 10.0  # Hz
-# The simulator's rates (Hz) and its ECU's set-point timeout (s): a fifth of its defaults, so
-# that the emulated guest keeps up (see live_sim.py)
+# Slow motion for a slower guest. The rates below were set for the guest at TUNED_SLOWNESS;
+# SCALE times slower still (a loaded host), the two processes and pytest need more CPU than
+# the guest has: the simulator ran up to 2.6 s behind its schedule, over and over, and each
+# GNSS gap of more than 0.5 s (the daemon's dead-reckoning limit, which its configuration does
+# not expose) left the daemon without a pose: off_path, and it let go. So the control rate,
+# the simulator's rates and the vehicle's speed all go down by SLOW_MOTION (SCALE, at most 5):
+# the same set-points and sensor frames per metre driven, and the guest's CPU keeps up. GNSS
+# stays at 5 Hz (the scenario's), and the physics at 10 Hz or more (LiveSettings' minimum).
+SLOW_MOTION = min(SCALE, 5.0)
+SPEED = 0.5 / SLOW_MOTION  # m/s (0.1 at the slowest; the laws command from 0.05)
+CONTROL_RATE = 10.0 / SLOW_MOTION  # Hz
+# The simulator's rates (Hz) and its ECU's set-point timeout (s, five control periods): a fifth
+# of its defaults, or less in slow motion, so that the emulated guest keeps up (live_sim.py)
 SIM_RATES = (
-    "--physics-rate", "20", "--encoder-rate", "20", "--speed-rate", "10", "--ecu-rate", "5",
-    "--setpoint-timeout", "0.5",
+    "--physics-rate", f"{max(20.0 / SLOW_MOTION, 10.0):.3f}",
+    "--encoder-rate", f"{20.0 / SLOW_MOTION:.3f}",
+    "--speed-rate", f"{10.0 / SLOW_MOTION:.3f}",
+    "--ecu-rate", f"{5.0 / SLOW_MOTION:.3f}",
+    "--setpoint-timeout", f"{5.0 / CONTROL_RATE:.3f}",
 )  # fmt: skip
+# How often the tests poll the control socket and the logs: fewer polls in a slower guest,
+# where each one takes CPU from the daemon and the simulator
+POLL = 0.05 * SCALE
 MAX_STEERING_DEG = 30.0
 # Each new Python process imports implementd (numpy, scipy, cantools...) over 9p in the guest:
 # 10-60 s each, more on a loaded machine. Both start at once.
 STARTUP = 240.0 * SCALE
-# Longest the simulator may be frozen for the counter injections; the daemon's thresholds
-# (encoder, speed, heading: 2 s; GNSS: epoch + 2 s; ECU 2.5 s) are well above it.
+# Longest the simulator's speed frames may be cut for the counter injections; the daemon's
+# speed threshold (STALE, below: 2 s x SCALE) is well above it.
 MAX_PAUSE = min(1.0 * SCALE, 4.0)
-MARKER_ID = 0x1FFFFFFE  # extended: on the bus for candump, filtered out for the daemon
 
 StartCandump = Callable[..., Candump]
 
@@ -299,7 +319,7 @@ class Rig:
                 if predicate(status):
                     return status
                 last = {k: status[k] for k in ("mode", "faults", "tick_age")}
-            time.sleep(0.05)
+            time.sleep(POLL)
         raise AssertionError(
             f"no status with {what} in {timeout} s; last: {last}\n"
             f"daemon log:\n{self.daemon.log.tail()}"
@@ -333,7 +353,7 @@ class Rig:
             if time.monotonic() > deadline:
                 raise AssertionError(f"no log event {what} in {timeout} s:\n{log.tail()}")
             self._check_alive()
-            time.sleep(0.05)
+            time.sleep(POLL)
 
     def rejections(
         self, *, after: int, until: Callable[[Mapping[str, int]], bool] = lambda _: True
@@ -486,6 +506,32 @@ def _print_load(rig: Rig) -> None:
         for e in link[:40]:
             extra = {k: e[k] for k in ("error", "opens", "kernel_filters", "reason") if k in e}
             print(f"  daemon {e.get('timestamp', '')} {e['event']} {extra}")
+    _print_closed_loop(rig)
+
+
+def _print_closed_loop(rig: Rig) -> None:
+    """The closed loop around each transition out of ENGAGED: why a test saw a fault it did not
+    provoke (a drift of the loop or a late input reads differently in these lines)."""
+    with contextlib.suppress(OSError, KeyError, IndexError, TypeError):
+        events = rig.daemon.log.events()
+        for e in rig.sim.log.events():
+            if e["event"] in ("live.ecu", "live.stalled"):
+                extra = {k: e[k] for k in ("t", "engaged", "reason", "seconds") if k in e}
+                print(f"  sim {e.get('timestamp', '')} {e['event']} {extra}")
+        for i, e in enumerate(events):
+            if e["event"] != "mode_transition" or e["from_mode"] != "engaged":
+                continue
+            print(
+                f"  daemon {e.get('timestamp', '')} engaged -> {e['to_mode']} "
+                f"roots {e['root_faults']} faults {e['faults']} ({e['reason']})"
+            )
+            before = [s for s in events[:i] if s["event"] == "summary"][-8:]
+            for s in before:
+                print(
+                    f"    summary {s.get('timestamp', '')} y {s['lateral_m']} y_T "
+                    f"{s['tool_lateral_m']} cmd {s['command_rad']} ticks {s['ticks']} "
+                    f"late max {s['lateness_max_ms']} ms p99 {s['lateness_p99_ms']} ms"
+                )
 
 
 # -- decoding captures ---------------------------------------------------------------------------
@@ -651,22 +697,26 @@ def test_injected_frames_are_counted_by_reason_and_ignored(rig: Rig, candump: St
     for frame in foreign:
         rig.cansend(frame)
 
-    # counters and range on VEHICLE_SPEED, with the simulator frozen (see the module doc).
+    # counters and range on VEHICLE_SPEED, with the simulator's speed frames cut (see the
+    # module doc).
     # An out-of-range *speed* is rejected without touching the supervisor's inputs (speed
     # freshness counts accepted frames); an out-of-range encoder value would rightly trip
     # encoder_invalid until the next good frame.
     speed_max_raw = round(30.0 / 0.001)  # the DBC's [-30|30] m/s, 0.001 m/s per bit
     assert rig.dbc.get_message_by_name("VEHICLE_SPEED").get_signal_by_name("SPEED").maximum == 30
     good = round(SPEED / 0.001)
-    # canplayer reads the frames from stdin: started now, so that nothing execs while frozen
+    # canplayer reads the frames from stdin: started before the cut, so that the cut lasts
+    # only as long as the frames take
     player = subprocess.Popen(["canplayer", "-t", "-g", "0"], stdin=subprocess.PIPE)
     paused = time.monotonic()
-    os.kill(rig.sim.proc.pid, signal.SIGSTOP)
+    os.kill(rig.sim.proc.pid, signal.SIGUSR1)  # live_sim.py: VEHICLE_SPEED cut, then its marker
     try:
-        # once candump has this frame, it has everything the simulator sent before it froze
-        # (the daemon's kernel filters drop it: an extended ID)
-        _raw_send(rig.channel, MARKER_ID | CAN_EFF_FLAG, b"ST")  # no exec while frozen
-        dump.wait_for(lambda f: f.is_extended_id and f.arbitration_id == MARKER_ID)
+        # once candump has the simulator's marker, it has every speed frame sent before the cut
+        dump.wait_for(
+            lambda f: (
+                f.is_extended_id and f.arbitration_id == CUT_MARKER_ID and f.data == CUT_MARKER_DATA
+            )
+        )
         last = [f for f in dump.frames() if f.arbitration_id == speed and not f.is_extended_id]
         p = _raw(rig, last[-1])["COUNTER"] if last else None
         assert p is not None, "candump saw no VEHICLE_SPEED from the simulator"
@@ -680,12 +730,12 @@ def test_injected_frames_are_counted_by_reason_and_ignored(rig: Rig, candump: St
         player.communicate(("\n".join(lines) + "\n").encode(), timeout=WAIT)
         assert player.returncode == 0, player.returncode
     finally:
-        os.kill(rig.sim.proc.pid, signal.SIGCONT)
+        os.kill(rig.sim.proc.pid, signal.SIGUSR2)  # its next speed frame: counter p + 1
         if player.poll() is None:
             player.kill()
             player.wait()
     pause = time.monotonic() - paused
-    print(f"\nsimulator frozen for {pause:.3f} s")
+    print(f"\nVEHICLE_SPEED cut for {pause:.3f} s")
     # the last frame in bus order: once it is counted, every frame before it was handled
     rig.cansend(f"{encoder:03X}#00")
 
@@ -707,7 +757,7 @@ def test_injected_frames_are_counted_by_reason_and_ignored(rig: Rig, candump: St
         assert line.split(" ", 2)[2] in lines_seen
 
     # ignored: the daemon never left ENGAGED and still is
-    assert pause < MAX_PAUSE, f"the simulator was frozen for {pause:.3f} s"
+    assert pause < MAX_PAUSE, f"VEHICLE_SPEED was cut for {pause:.3f} s"
     assert rig.daemon.log.since(mark, "mode_transition") == []
     assert rig.status()["mode"] == "engaged"
     # the simulator is in sequence again: no rejection after the sentinel
@@ -809,7 +859,7 @@ def test_link_down_while_engaged_faults_then_standby(
     again = rig.status()
     assert again["mode"] == "fault"
     assert again["tick_age"] is not None
-    assert again["tick_age"] < 1.0
+    assert again["tick_age"] < 10.0 / CONTROL_RATE
 
     vcan_link.set_up()
     down_for = time.monotonic() - went_down
