@@ -12,8 +12,8 @@ Rates suit the emulated guest, about 13x slower than the host and shared by thre
 processes: the daemon at 10 Hz, the simulator (``live_sim.py``: ``implementd sim --live``'s
 LiveVehicle with its rates as options) at a fifth of its defaults, GNSS at 5 Hz, walking pace
 on a long straight, staleness thresholds of about 2 s. In a slower guest (SCALE > 1: a loaded
-host) the control and sensor rates and the speed go down together (SLOW_MOTION) and the
-thresholds up (STALE).
+host) the simulator's rates and the speed go down together (SLOW_MOTION) and the thresholds
+up (STALE).
 
 What the kernel does with the daemon's socket
 ---------------------------------------------
@@ -98,21 +98,22 @@ DBC = REPO / "dbc" / "implementd.dbc"
 # SCALE times slower still (a loaded host), the two processes and pytest need more CPU than
 # the guest has: the simulator ran up to 2.6 s behind its schedule, over and over, and each
 # GNSS gap of more than 0.5 s (the daemon's dead-reckoning limit, which its configuration does
-# not expose) left the daemon without a pose: off_path, and it let go. So the control rate,
-# the simulator's rates and the vehicle's speed all go down by SLOW_MOTION (SCALE, at most 5):
-# the same set-points and sensor frames per metre driven, and the guest's CPU keeps up. GNSS
-# stays at 5 Hz (the scenario's), and the physics at 10 Hz or more (LiveSettings' minimum).
+# not expose) left the daemon without a pose: off_path, and it let go. So the simulator's
+# rates and the vehicle's speed go down by SLOW_MOTION (SCALE, at most 5): the same sensor
+# frames per metre driven, and the guest's CPU keeps up; its ECU waits SLOW_MOTION times longer
+# for a set-point. The daemon stays at 10 Hz (its configuration's minimum), GNSS at 5 Hz (the
+# scenario's) and the physics at 10 Hz or more (LiveSettings' minimum).
 SLOW_MOTION = min(SCALE, 5.0)
 SPEED = 0.5 / SLOW_MOTION  # m/s (0.1 at the slowest; the laws command from 0.05)
-CONTROL_RATE = 10.0 / SLOW_MOTION  # Hz
-# The simulator's rates (Hz) and its ECU's set-point timeout (s, five control periods): a fifth
-# of its defaults, or less in slow motion, so that the emulated guest keeps up (live_sim.py)
+CONTROL_RATE = 10.0  # Hz
+# The simulator's rates (Hz) and its ECU's set-point timeout (s): a fifth of its defaults, or
+# less in slow motion, so that the emulated guest keeps up (see live_sim.py)
 SIM_RATES = (
     "--physics-rate", f"{max(20.0 / SLOW_MOTION, 10.0):.3f}",
     "--encoder-rate", f"{20.0 / SLOW_MOTION:.3f}",
     "--speed-rate", f"{10.0 / SLOW_MOTION:.3f}",
     "--ecu-rate", f"{5.0 / SLOW_MOTION:.3f}",
-    "--setpoint-timeout", f"{5.0 / CONTROL_RATE:.3f}",
+    "--setpoint-timeout", f"{0.5 * SLOW_MOTION:.3f}",
 )  # fmt: skip
 # How often the tests poll the control socket and the logs: fewer polls in a slower guest,
 # where each one takes CPU from the daemon and the simulator
@@ -514,10 +515,16 @@ def _print_closed_loop(rig: Rig) -> None:
     provoke (a drift of the loop or a late input reads differently in these lines)."""
     with contextlib.suppress(OSError, KeyError, IndexError, TypeError):
         events = rig.daemon.log.events()
-        for e in rig.sim.log.events():
-            if e["event"] in ("live.ecu", "live.stalled"):
-                extra = {k: e[k] for k in ("t", "engaged", "reason", "seconds") if k in e}
-                print(f"  sim {e.get('timestamp', '')} {e['event']} {extra}")
+        # the ECU's changes and the simulator's stalls long enough to starve the daemon's dead
+        # reckoning (0.5 s without a GNSS epoch), at most 40 lines
+        sim = [
+            e
+            for e in rig.sim.log.events()
+            if e["event"] == "live.ecu" or (e["event"] == "live.stalled" and e["seconds"] > 0.3)
+        ]
+        for e in sim[:40]:
+            extra = {k: e[k] for k in ("t", "engaged", "reason", "seconds") if k in e}
+            print(f"  sim {e.get('timestamp', '')} {e['event']} {extra}")
         for i, e in enumerate(events):
             if e["event"] != "mode_transition" or e["from_mode"] != "engaged":
                 continue
@@ -859,7 +866,7 @@ def test_link_down_while_engaged_faults_then_standby(
     again = rig.status()
     assert again["mode"] == "fault"
     assert again["tick_age"] is not None
-    assert again["tick_age"] < 10.0 / CONTROL_RATE
+    assert again["tick_age"] < 1.0
 
     vcan_link.set_up()
     down_for = time.monotonic() - went_down
