@@ -335,7 +335,19 @@ class Rig:
         reply = control(self.socket_path, {"cmd": "engage"})
         if not reply["ok"]:  # already engaged is refused too; anything else is a failure
             assert self.status()["mode"] == "engaged", reply
-        return self.wait_mode("engaged")
+        status = self.wait_mode("engaged")
+        # The status may say ENGAGED before the daemon's log has the transition (a slow guest:
+        # seen 2026-12-24, a test's log mark taken after engage() then had ready -> engaged in
+        # it): wait for the line, so that a mark taken after engage() follows it.
+        deadline = time.monotonic() + WAIT
+        while True:
+            moves = [e for e in self.daemon.log.events() if e["event"] == "mode_transition"]
+            if moves and moves[-1]["to_mode"] == "engaged":
+                return status
+            if time.monotonic() > deadline:
+                raise AssertionError(f"ENGAGED, but not in the daemon's log in {WAIT} s: {moves}")
+            self._check_alive()
+            time.sleep(POLL)
 
     def wait_event(
         self,
