@@ -919,7 +919,17 @@ def test_recreated_interface_is_reopened(
     rig.engage()
     mark = rig.daemon.log.mark()
     vcan_link.delete()
-    rig.wait_status(lambda s: s["mode"] == "fault", "fault with the interface gone")
+    # The transition, from the daemon's log: FAULT lasts fault_hold (1 s) before STANDBY, which
+    # a status poll in a guest 30x slower than the host can miss (it did, under load).
+    rig.wait_event(
+        rig.daemon.log,
+        lambda e: (
+            e["event"] == "mode_transition"
+            and (e["from_mode"], e["to_mode"]) == ("engaged", "fault")
+        ),
+        "engaged -> fault with the interface gone",
+        after=mark,
+    )
     # the receive side hears ENODEV once; the link is marked failed and reopened with backoff
     failed = rig.wait_event(
         rig.daemon.log,
