@@ -24,6 +24,7 @@ from typing import IO, Any
 import pytest
 from test_reliability_process import (
     STARTUP,
+    Rig,
     _state_config,
     control,
     rig,
@@ -135,6 +136,24 @@ def let_go_checks(frames: list[tuple[float, bool, float]], sent: float) -> tuple
 # -- signals ---------------------------------------------------------------------------------------
 
 
+async def terminate(r: Rig) -> dict[str, Any]:
+    """SIGTERM to the rig's daemon, its exit awaited: ``code``, every set-point on the wire
+    (``frames``), the signal's time (``stop``), the ``socket`` and ``log`` paths."""
+    r.wire.drain()
+    stop = time.monotonic()
+    r.process.send_signal(signal.SIGTERM)
+    code = await asyncio.wait_for(r.process.wait(), 10.0)
+    await asyncio.sleep(0.2)
+    r.wire.drain()
+    return {
+        "code": code,
+        "frames": list(r.wire.setpoints),
+        "stop": stop,
+        "socket": r.socket,
+        "log": r.log,
+    }
+
+
 def test_sighup_while_engaged_reloads_presets_and_keeps_steering(notify: NotifySink) -> None:
     """Before: SIGHUP killed the engaged daemon at once (exit 129: the last frame enabled, no
     disabled frame, nothing logged, the socket file left). Now it reloads the presets (a new
@@ -165,22 +184,12 @@ def test_sighup_while_engaged_reloads_presets_and_keeps_steering(notify: NotifyS
             listed = await control(r.socket, {"cmd": "presets"})
             after = [f for f in r.wire.setpoints if f[0] >= sent]
             # and a stop afterwards is still a let-go
-            r.wire.drain()
-            stop = time.monotonic()
-            r.process.send_signal(signal.SIGTERM)
-            code = await asyncio.wait_for(r.process.wait(), 10.0)
-            await asyncio.sleep(0.2)
-            r.wire.drain()
             return {
                 "status": status,
                 "presets": listed,
                 "after": after,
-                "code": code,
-                "frames": list(r.wire.setpoints),
-                "stop": stop,
                 "sent": sent,
-                "socket": r.socket,
-                "log": r.log,
+                **await terminate(r),
             }
 
     out = asyncio.run(main())
@@ -261,21 +270,7 @@ def test_signals_that_would_kill_by_default_are_logged_and_ignored(signum: int) 
             alive = r.process.returncode is None
             status = await control(r.socket, {"cmd": "status"}) if alive else {}
             after = [f for f in r.wire.setpoints if f[0] >= sent]
-            r.wire.drain()
-            stop = time.monotonic()
-            r.process.send_signal(signal.SIGTERM)
-            code = await asyncio.wait_for(r.process.wait(), 10.0)
-            await asyncio.sleep(0.2)
-            r.wire.drain()
-            return {
-                "alive": alive,
-                "status": status,
-                "after": after,
-                "code": code,
-                "frames": list(r.wire.setpoints),
-                "stop": stop,
-                "log": r.log,
-            }
+            return {"alive": alive, "status": status, "after": after, **await terminate(r)}
 
     out = asyncio.run(main())
     assert out["alive"], f"the daemon died of signal {signum} (exit {out['code']})"
