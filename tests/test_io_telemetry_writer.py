@@ -96,6 +96,21 @@ def writer(file: FilePath, **kwargs: Any) -> TelemetryWriter:
     return TelemetryWriter(file, **options)
 
 
+def written(file: FilePath, count: int, **kwargs: Any) -> TelemetryWriter:
+    """A writer on ``file`` (``writer``'s settings and ``kwargs``) that wrote rows 0 ..
+    ``count - 1`` at one instant and was closed."""
+
+    async def body() -> TelemetryWriter:
+        w = writer(file, **kwargs)
+        for k in range(count):
+            w.write(numbered_row(k), "engaged", "", now=0.0)
+        await w.close()
+        return w
+
+    result: TelemetryWriter = run(body)
+    return result
+
+
 def chain(file: FilePath, backups: int) -> list[FilePath]:
     """file.<backups> ... file.1, file: oldest first, only those that exist."""
     names = [file.with_name(f"{file.name}.{k}") for k in range(backups, 0, -1)] + [file]
@@ -426,15 +441,7 @@ def test_cancelling_run_during_a_slow_flush_loses_nothing(tmp_path: FilePath) ->
 
 def test_full_queue_drops_the_oldest_rows(tmp_path: FilePath) -> None:
     file = tmp_path / "telemetry.csv"
-
-    async def body() -> TelemetryWriter:
-        w = writer(file, max_pending=10)
-        for k in range(25):
-            w.write(numbered_row(k), "engaged", "", now=0.0)
-        await w.close()
-        return w
-
-    w = run(body)
+    w = written(file, 25, max_pending=10)
     assert w.stats["rows_dropped"] == 15
     assert list(read_telemetry(file).columns["t"]) == [float(k) for k in range(15, 25)]
 
@@ -533,15 +540,7 @@ def test_a_directory_at_the_file_is_a_write_error_never_renamed(tmp_path: FilePa
     file = tmp_path / "telemetry.csv"
     file.mkdir()
     (file / "keep.txt").write_text("an operator's file")
-
-    async def body() -> TelemetryWriter:
-        w = writer(file, backups=3)
-        for k in range(5):
-            w.write(numbered_row(k), "engaged", "", now=0.0)
-        await w.close()
-        return w
-
-    w = run(body)
+    w = written(file, 5, backups=3)
     assert (file / "keep.txt").read_text() == "an operator's file"
     assert not file.with_name("telemetry.csv.1").exists()
     assert w.stats["write_errors"] >= 1
