@@ -743,7 +743,9 @@ def test_gga_round_trip(case: tuple[str, dict[str, object]]) -> None:
         if expected is None:
             assert attr is None, name
         else:
-            assert attr == pytest.approx(expected, abs=tol), name
+            # tol is half the last printed digit; 1e-9 more for the float arithmetic at an exact
+            # half (0.125 printed as "0.12": |0.12 - 0.125| is 0.005000000000000004)
+            assert attr == pytest.approx(expected, abs=tol + 1e-9), name
     assert fix.received_at == 5.0
     assert len(sentence) - 2 <= DEFAULT_MAX_LINE_LENGTH
 
