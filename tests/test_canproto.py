@@ -7,7 +7,6 @@ hand decoding of little-endian fields, and the text of python-can's ASC captures
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import re
@@ -69,12 +68,7 @@ from implementd.protocol.can import (
     SetpointCommand,
     SpeedReading,
     SteeringReading,
-    Verdict,
-    _accepted,
     _decode_raw,
-    _ecu_status,
-    _speed_reading,
-    _steering_reading,
 )
 
 TESTS = Path(__file__).resolve().parent
@@ -1089,28 +1083,3 @@ def test_crc_resumed_after_a_prefix_equals_the_crc_of_the_joined_bytes(
     joined = prefix + data[:skip] + data[skip + 1 :]
     assert crc8.resume_skipping(crc8.register(prefix), data, skip) == crc8(joined)
     assert crc8(joined) == ref_crc8_j1850(joined)
-
-
-def test_readings_built_through_their_slots_equal_the_constructed_ones() -> None:
-    """The receive path's constructors make the same frozen objects as the classes' own."""
-    built: list[tuple[Any, Any]] = [
-        (_steering_reading(0.25, 3, 1.5), SteeringReading(0.25, 3, 1.5)),
-        (_speed_reading(-1.0, 15, 2.0), SpeedReading(-1.0, 15, 2.0)),
-        (_ecu_status(True, False, True, 0, 3.0), EcuStatus(True, False, True, 0, 3.0)),
-    ]
-    reading = SteeringReading(0.1, 1, 0.0)
-    built.append(
-        (
-            _accepted(reading, MessageKind.STEER_ANGLE_SENSOR),
-            Verdict(reading, None, MessageKind.STEER_ANGLE_SENSOR),
-        )
-    )
-    for fast, slow in built:
-        assert type(fast) is type(slow)
-        assert fast == slow
-        assert hash(fast) == hash(slow)
-        assert repr(fast) == repr(slow)
-        assert dataclasses.astuple(fast) == dataclasses.astuple(slow)
-        first = dataclasses.fields(fast)[0].name
-        with pytest.raises(dataclasses.FrozenInstanceError):
-            setattr(fast, first, None)

@@ -22,14 +22,13 @@ error-frame decoding are specified in docs/can.md.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum, IntEnum, StrEnum
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, ClassVar, Final, TypeAlias, TypeVar, cast
+from typing import Any, ClassVar, Final, TypeAlias, cast
 
 import can
 import cantools
@@ -909,72 +908,6 @@ class ControllerStatus:
 Reading: TypeAlias = SteeringReading | SpeedReading | EcuStatus | SetpointCommand | ControllerStatus
 
 
-# The receive path builds the readings it accepts (up to 170 a second) and their Verdict with
-# these instead of the dataclass __init__, which assigns each field of a frozen dataclass through
-# object.__setattr__, a generic lookup by name: setting the slot descriptors directly builds the
-# same object (same class, fields, equality, hash, repr) in about 60 % of the time.
-# _slot_setters checks at import that each class is a frozen slots dataclass whose fields are
-# exactly the ones set, in order, with nothing __init__ would run besides (no __post_init__, no
-# init=False field): a field added or renamed stops the import instead of being left unset.
-
-_new_object: Final = object.__new__
-
-
-def _slot_setters(
-    cls: type, names: tuple[str, ...]
-) -> tuple[Callable[[object, object], None], ...]:
-    params = getattr(cls, "__dataclass_params__", None)
-    found = tuple(f.name for f in dataclasses.fields(cls) if f.init) if params is not None else ()
-    if (
-        params is None
-        or not params.frozen
-        or "__slots__" not in vars(cls)
-        or found != names
-        or len(dataclasses.fields(cls)) != len(names)
-        or hasattr(cls, "__post_init__")
-    ):  # pragma: no cover - a programming error, caught by any import
-        raise TypeError(f"{cls.__name__}: fields {found}, expected {names}")
-    return tuple(vars(cls)[name].__set__ for name in names)
-
-
-_ValueReading = TypeVar("_ValueReading", SteeringReading, SpeedReading)
-
-
-def _value_reading_constructor(
-    cls: type[_ValueReading], value_field: str
-) -> Callable[[float, int, float], _ValueReading]:
-    """``cls(value, counter, t)`` for a reading of one value, faster (see above)."""
-    set_value, set_counter, set_t = _slot_setters(cls, (value_field, "counter", "received_at"))
-
-    def construct(value: float, counter: int, t: float) -> _ValueReading:
-        reading: _ValueReading = _new_object(cls)
-        set_value(reading, value)
-        set_counter(reading, counter)
-        set_t(reading, t)
-        return reading
-
-    return construct
-
-
-_steering_reading: Final = _value_reading_constructor(SteeringReading, "angle")
-_speed_reading: Final = _value_reading_constructor(SpeedReading, "speed")
-_ECU_SLOTS: Final = _slot_setters(
-    EcuStatus, ("autosteer_available", "override", "fault", "counter", "received_at")
-)
-
-
-def _ecu_status(available: bool, override: bool, fault: bool, counter: int, t: float) -> EcuStatus:
-    """``EcuStatus(available, override, fault, counter, t)``, faster (see above)."""
-    reading: EcuStatus = _new_object(EcuStatus)
-    set_available, set_override, set_fault, set_counter, set_t = _ECU_SLOTS
-    set_available(reading, available)
-    set_override(reading, override)
-    set_fault(reading, fault)
-    set_counter(reading, counter)
-    set_t(reading, t)
-    return reading
-
-
 # (payload word, counter, received_at) -> the reading of a frame that passed every check.
 _ReadingBuilder: TypeAlias = Callable[[int, int, float], Reading]
 
@@ -1001,7 +934,7 @@ def _reading_builder(codec: _MessageCodec) -> _ReadingBuilder:
 
         def steering(word: int, counter: int, t: float) -> Reading:
             raw = (((word >> a_shift) & a_mask) ^ a_sign) - a_sign
-            return _steering_reading((raw * a_scale + a_offset) * a_si, counter, t)
+            return SteeringReading((raw * a_scale + a_offset) * a_si, counter, t)
 
         return steering
     if kind is MessageKind.VEHICLE_SPEED:
@@ -1009,7 +942,7 @@ def _reading_builder(codec: _MessageCodec) -> _ReadingBuilder:
 
         def speed(word: int, counter: int, t: float) -> Reading:
             raw = (((word >> v_shift) & v_mask) ^ v_sign) - v_sign
-            return _speed_reading((raw * v_scale + v_offset) * v_si, counter, t)
+            return SpeedReading((raw * v_scale + v_offset) * v_si, counter, t)
 
         return speed
     if kind is MessageKind.ECU_STATUS:
@@ -1018,7 +951,7 @@ def _reading_builder(codec: _MessageCodec) -> _ReadingBuilder:
         fault = flag("ECU_FAULT")
 
         def ecu(word: int, counter: int, t: float) -> Reading:
-            return _ecu_status(
+            return EcuStatus(
                 bool((word >> available) & 1),
                 bool((word >> override) & 1),
                 bool((word >> fault) & 1),
@@ -1377,18 +1310,6 @@ class _RxPlan:
 
 
 _COUNTER_MASK: Final = COUNTER_MODULUS - 1
-_VERDICT_SLOTS: Final = _slot_setters(Verdict, ("reading", "reason", "kind", "extra"))
-
-
-def _accepted(reading: Reading, kind: MessageKind) -> Verdict:
-    """``Verdict(reading, None, kind)``, faster (see _slot_setters)."""
-    verdict: Verdict = _new_object(Verdict)
-    set_reading, set_reason, set_kind, set_extra = _VERDICT_SLOTS
-    set_reading(verdict, reading)
-    set_reason(verdict, None)
-    set_kind(verdict, kind)
-    set_extra(verdict, ())
-    return verdict
 
 
 class CanReceiver:
@@ -1522,7 +1443,7 @@ class CanReceiver:
         track.last_outcome = None
         track.last_accepted_at = received_at
         track.accepted += 1
-        return _accepted(plan.build(word, counter, received_at), kind)
+        return Verdict(plan.build(word, counter, received_at), None, kind)
 
     def _reject(
         self,
