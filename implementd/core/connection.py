@@ -771,12 +771,7 @@ class Connection:
         faults = decision.faults
         first_fault = first_root(faults) if faults else None
         mode = decision.mode
-        due = self._next_status_at  # _status_due() is False before it: not called then
-        if (
-            self._status_period is not None
-            and not (due is not None and now < due)
-            and self._status_due(now)
-        ):
+        if self._status_due(now):
             frames = frames + self._status_frames(mode, first_fault, tool, settings)
         rejected = self._rejected
         if rejected is None:
