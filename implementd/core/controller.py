@@ -42,7 +42,6 @@ from implementd.core.laws import (
     SteeringCommand,
     SteeringLimits,
     ToolErrorSource,
-    compute_command,
 )
 from implementd.core.mpc import MpcGains, MpcLaw
 from implementd.core.path import Path, PathMatch, PathTracker
@@ -316,10 +315,6 @@ def evaluate_law(
             measurement,
             preview,
             sliding=slip,
-        )
-    if sliding is None:  # the plain law, as compute_command_sliding would call it
-        return compute_command(
-            settings.law, deviation, geometry, settings.gains, settings.limits, measurement
         )
     return compute_command_sliding(
         settings.law,
