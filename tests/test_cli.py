@@ -466,3 +466,29 @@ def test_console_script_bad_scenario(tmp_path: Path) -> None:
     assert done.stderr.splitlines() == [
         "implementd: error: control.speed: must be in [0.05, 15] (m/s), got 99"
     ]
+
+
+# ---- the parser ---------------------------------------------------------------------------------
+
+
+def test_every_subcommand_is_listed_in_order_and_runs_its_modules_handler(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from implementd.cli import SUBCOMMANDS, build_parser
+
+    with pytest.raises(SystemExit) as done:
+        main(["--help"])
+    assert done.value.code == 0
+    listing = "{" + ",".join(command.name for command in SUBCOMMANDS) + "}"
+    assert listing == "{run,ctl,check-config,record,gnss,sim,demo,report,audit,paper}"
+    usage = capsys.readouterr().out
+    assert listing in usage
+    words = " ".join(usage.split())  # argparse wraps the help lines to the terminal
+    for command in SUBCOMMANDS:
+        assert f" {command.name} {command.help} " in words
+    parser = build_parser()
+    gnss = parser.parse_args(["gnss", "decode", "x.log"])
+    assert gnss.handler.__module__ == "implementd.cli.gnss"
+    assert parser.parse_args(["check-config", "x.toml"]).handler.__module__ == (
+        "implementd.cli.check_config"
+    )

@@ -37,7 +37,13 @@ from typing import Any
 
 import pytest
 
-from implementd.cli.gnss import EXIT_OK, EXIT_UNREADABLE, add_arguments, run
+from implementd.cli.gnss import (
+    EXIT_OK,
+    EXIT_UNREADABLE,
+    add_arguments,
+    add_decode_arguments,
+    decode,
+)
 from implementd.protocol.nmea import RejectReason, format_gga, format_hdt, with_checksum
 
 CAPTURES = Path(__file__).resolve().parent / "data" / "captures"
@@ -62,13 +68,13 @@ def corpus() -> Path:
 
 @pytest.fixture(scope="module")
 def decoded(corpus: Path) -> dict[str, list[dict[str, Any]]]:
-    """run() over every log at once, NMEA only; records grouped by log (relative name).
+    """decode() over every log at once, NMEA only; records grouped by log (relative name).
 
     The UBX side of the same logs (``--protocol auto/ubx``) is tested in test_ubx_capture.py.
     """
     out = io.StringIO()
     err = io.StringIO()
-    status = run([corpus / name for name in LOGS], out, err=err, protocol="nmea")
+    status = decode([corpus / name for name in LOGS], out, err=err, protocol="nmea")
     assert status == EXIT_OK, err.getvalue()
     assert err.getvalue() == ""
     grouped: dict[str, list[dict[str, Any]]] = defaultdict(list)
@@ -535,7 +541,7 @@ def test_comments_quoting_sentences_are_skipped_but_binary_hash_lines_are_data(
         + hdt.encode()  # UBX bytes starting with '#', then a sentence
     )
     out = io.StringIO()
-    assert run([path], out) == EXIT_OK
+    assert decode([path], out) == EXIT_OK
     records = [json.loads(t) for t in out.getvalue().splitlines()]
     assert [r["type"] for r in records] == ["fix", "heading", "summary"]
     assert records[0]["line"] == 3
@@ -551,7 +557,7 @@ def test_unterminated_last_sentence_is_decided_at_end_of_file(tmp_path: Path) ->
     path = tmp_path / "cut.log"
     path.write_bytes(with_checksum("GPHDT,1.5,T").rstrip("\r\n").encode())
     out = io.StringIO()
-    assert run([path], out) == EXIT_OK
+    assert decode([path], out) == EXIT_OK
     first = json.loads(out.getvalue().splitlines()[0])
     assert (first["type"], first["line"], first["heading_deg"]) == ("heading", 1, 1.5)
 
@@ -561,7 +567,7 @@ def test_missing_file_exits_2_and_names_it(tmp_path: Path) -> None:
     good.write_bytes(format_hdt(3.0).encode())
     missing = tmp_path / "nope.log"
     out, err = io.StringIO(), io.StringIO()
-    assert run([missing, good, tmp_path], out, err=err) == EXIT_UNREADABLE
+    assert decode([missing, good, tmp_path], out, err=err) == EXIT_UNREADABLE
     assert str(missing) in err.getvalue()
     assert str(tmp_path) in err.getvalue()
     # the readable file was still decoded
@@ -571,16 +577,25 @@ def test_missing_file_exits_2_and_names_it(tmp_path: Path) -> None:
 
 def test_bad_line_length_option_exits_2() -> None:
     err = io.StringIO()
-    assert run([], io.StringIO(), max_line_length=3, err=err) == EXIT_UNREADABLE
+    assert decode([], io.StringIO(), max_line_length=3, err=err) == EXIT_UNREADABLE
     assert "max_line_length" in err.getvalue()
 
 
-def test_add_arguments() -> None:
+def test_add_decode_arguments() -> None:
     parser = argparse.ArgumentParser()
-    add_arguments(parser)
+    add_decode_arguments(parser)
     args = parser.parse_args(["a.log", "b.log", "--max-line-length", "90"])
     assert args.files == ["a.log", "b.log"]
     assert args.max_line_length == 90
     assert parser.parse_args(["x"]).max_line_length == 200
     with pytest.raises(SystemExit):
         parser.parse_args([])
+
+
+def test_add_arguments_has_the_decode_tool() -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["decode", "a.log", "--protocol", "nmea"])
+    assert (args.gnss_command, args.files, args.protocol) == ("decode", ["a.log"], "nmea")
+    with pytest.raises(SystemExit):
+        parser.parse_args([])  # a tool is required

@@ -30,7 +30,7 @@ from typing import Any
 import pytest
 from pyubx2 import UBXReader
 
-from implementd.cli.gnss import EXIT_OK, run
+from implementd.cli.gnss import EXIT_OK, decode
 
 CAPTURES = Path(__file__).resolve().parent / "data" / "captures" / "nmea"
 LOG = CAPTURES / "gpsd" / "ublox-zed-f9r.log"
@@ -41,7 +41,7 @@ PVT_RESOLUTION_DEG = 1e-7
 
 def _decode(protocol: str) -> list[dict[str, Any]]:
     out = io.StringIO()
-    assert run([LOG], out, protocol=protocol) == EXIT_OK
+    assert decode([LOG], out, protocol=protocol) == EXIT_OK
     return [json.loads(line) for line in out.getvalue().splitlines()]
 
 

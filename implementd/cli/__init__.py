@@ -1,10 +1,12 @@
 """The ``implementd`` command line: one entry point, one module per subcommand.
 
-Each module in :data:`SUBCOMMANDS` (cantools' ``subparsers`` layout) has
-``add_subparser(subparsers)``, which registers its arguments and sets ``handler``, and imports
-what its job needs (numpy, scipy, matplotlib, the daemon) only inside its handler: building the
-parser costs little, so ``implementd --help``, ``implementd ctl ...`` and ``implementd gnss
-decode`` start at once (tests/test_cli_imports.py checks which modules they load).
+Each subcommand in :data:`SUBCOMMANDS` has its module (``check-config``: ``check_config.py``)
+with ``add_arguments(parser)`` and the handler ``run(args) -> int``; :func:`build_parser`
+registers them all the same way (cantools' modules each repeat that registration in their own
+``add_subparser``). A module imports what its job needs (numpy, scipy, matplotlib, the daemon)
+only inside ``run``: building the parser costs little, so ``implementd --help``, ``implementd
+ctl ...`` and ``implementd gnss decode`` start at once (tests/test_cli_imports.py checks which
+modules they load).
 
 Errors the user can fix (a bad file, a bad key, an output that cannot be written) print one
 line naming the problem and exit 2; nothing here prints a traceback for bad input. A closed
@@ -21,24 +23,31 @@ import importlib
 import os
 import sys
 from collections.abc import Sequence
+from typing import NamedTuple
 
 from implementd.errors import ImplementdError
 
 EXIT_USAGE = 2
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE
 
+
+class Subcommand(NamedTuple):
+    name: str  # as typed after ``implementd``; its module is the name with "_" for "-"
+    help: str  # its line in ``implementd --help``
+
+
 # In the order ``implementd --help`` lists them.
-SUBCOMMANDS: tuple[str, ...] = (
-    "run",
-    "ctl",
-    "check_config",
-    "record",
-    "gnss",
-    "sim",
-    "demo",
-    "report",
-    "audit",
-    "paper",
+SUBCOMMANDS: tuple[Subcommand, ...] = (
+    Subcommand("run", "run the steering daemon"),
+    Subcommand("ctl", "control a running daemon over its socket"),
+    Subcommand("check-config", "validate a daemon configuration without starting it"),
+    Subcommand("record", "record the driven path as a path CSV (teach and repeat)"),
+    Subcommand("gnss", "GNSS tools"),
+    Subcommand("sim", "run a scenario in the offline simulator"),
+    Subcommand("demo", "the live demo: daemon + simulator over a pty and CAN, one process"),
+    Subcommand("report", "draw the paper's figures from telemetry CSV files"),
+    Subcommand("audit", "recompute every command in a telemetry file from its logged inputs"),
+    Subcommand("paper", "reproduce the paper's experiments in the simulator"),
 )
 
 
@@ -47,8 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
         prog="implementd", description="Steering daemon for agricultural robots, and its tools."
     )
     subparsers = parser.add_subparsers(dest="command", required=True)
-    for name in SUBCOMMANDS:
-        importlib.import_module(f"implementd.cli.{name}").add_subparser(subparsers)
+    for command in SUBCOMMANDS:
+        module = importlib.import_module(f"implementd.cli.{command.name.replace('-', '_')}")
+        subparser = subparsers.add_parser(command.name, help=command.help)
+        module.add_arguments(subparser)
+        subparser.set_defaults(handler=module.run)
     return parser
 
 

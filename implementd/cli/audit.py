@@ -25,18 +25,14 @@ def _tolerance(text: str) -> float:
     return value
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    audit = subparsers.add_parser(
-        "audit", help="recompute every command in a telemetry file from its logged inputs"
-    )
-    audit.add_argument("file", help="telemetry CSV file (simulator or daemon)")
-    audit.add_argument(
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", help="telemetry CSV file (simulator or daemon)")
+    parser.add_argument(
         "--tolerance",
         type=_tolerance,
         default=DEFAULT_TOLERANCE,
         help=f"largest discrepancy accepted, rad (default {DEFAULT_TOLERANCE:g}); exit 1 above",
     )
-    audit.set_defaults(handler=run)
 
 
 def _counts(counts: dict[str, int]) -> str:

@@ -64,14 +64,6 @@ class Check:
     message: str
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    parser = subparsers.add_parser(
-        "check-config", help="validate a daemon configuration without starting it"
-    )
-    add_arguments(parser)
-    parser.set_defaults(handler=run)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", help="daemon configuration TOML to check")
 

@@ -85,12 +85,6 @@ def _common(parser: argparse.ArgumentParser, *, suppress: bool) -> None:
     )
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    parser = subparsers.add_parser("ctl", help="control a running daemon over its socket")
-    add_arguments(parser)
-    parser.set_defaults(handler=run)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``implementd ctl``; the request is built by :func:`run`."""
     _common(parser, suppress=False)

@@ -22,37 +22,33 @@ if TYPE_CHECKING:
     from implementd.sim.scenario import Run
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    demo = subparsers.add_parser(
-        "demo", help="the live demo: daemon + simulator over a pty and CAN, one process"
-    )
-    demo.add_argument(
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
         "scenario",
         nargs="?",
         default=str(default_scenario_dir() / "paper-field.toml"),
         help="scenario TOML",
     )
-    demo.add_argument("--law", choices=LAW_NAMES, default="backstepping")
-    demo.add_argument(
+    parser.add_argument("--law", choices=LAW_NAMES, default="backstepping")
+    parser.add_argument(
         "--speed", type=float, default=2.0, help="forward speed (m/s); the paper drove 0.75"
     )
-    demo.add_argument(
+    parser.add_argument(
         "--slip-compensation",
         action="store_true",
         help="the daemon runs the sliding observer and the extended-model law",
     )
-    demo.add_argument(
+    parser.add_argument(
         "--protocol",
         choices=("dbc", "isobus"),
         default="dbc",
         help="the vehicle's CAN protocol: the DBC's ECU, or an ISOBUS tractor (ISO 11783-7)",
     )
-    demo.add_argument(
+    parser.add_argument(
         "--out",
         default="out/demo",
         help="directory for the run's telemetry and its figure (default out/demo)",
     )
-    demo.set_defaults(handler=run)
 
 
 def write_outputs(result: DemoResult, out: Path, run: Run) -> Path:

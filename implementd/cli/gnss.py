@@ -56,33 +56,34 @@ from implementd.protocol.nmea import (
     SpeedReading,
 )
 
-__all__ = ["EXIT_OK", "EXIT_UNREADABLE", "add_arguments", "event_record", "run"]
+__all__ = [
+    "EXIT_OK",
+    "EXIT_UNREADABLE",
+    "add_arguments",
+    "add_decode_arguments",
+    "decode",
+    "event_record",
+    "run",
+]
 
 EXIT_OK = 0
 EXIT_UNREADABLE = 2
 _CHUNK = 65536
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    gnss = subparsers.add_parser("gnss", help="GNSS tools")
-    gnss_sub = gnss.add_subparsers(dest="gnss_command", required=True)
-    decode = gnss_sub.add_parser(
-        "decode", help="decode NMEA/UBX logs: one JSON line per fix, heading or speed"
-    )
-    add_arguments(decode)
-    decode.set_defaults(
-        handler=lambda args: run(
-            args.files, sys.stdout, max_line_length=args.max_line_length, protocol=args.protocol
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``implementd gnss``'s tools: ``decode`` (:func:`add_decode_arguments`)."""
+    tools = parser.add_subparsers(dest="gnss_command", required=True)
+    add_decode_arguments(
+        tools.add_parser(
+            "decode", help="decode NMEA/UBX logs: one JSON line per fix, heading or speed"
         )
     )
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``gnss decode``: ``args.files``, ``args.max_line_length``, ``args.protocol``.
-
-    Wire as ``run(args.files, sys.stdout, max_line_length=args.max_line_length,
-    protocol=args.protocol)``.
-    """
+def add_decode_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``gnss decode``: ``args.files``, ``args.max_line_length``, ``args.protocol``
+    (:func:`run` passes them to :func:`decode`)."""
     parser.add_argument("files", nargs="+", metavar="FILE", help="NMEA capture(s) to decode")
     parser.add_argument(
         "--max-line-length",
@@ -222,7 +223,14 @@ def _decode_file(
     return wide, "UTF-32" if b"$\x00\x00\x00" in first else "UTF-16"
 
 
-def run(
+def run(args: argparse.Namespace) -> int:
+    """``implementd gnss decode``: the named files to stdout."""
+    return decode(
+        args.files, sys.stdout, max_line_length=args.max_line_length, protocol=args.protocol
+    )
+
+
+def decode(
     files: Sequence[str | os.PathLike[str]],
     out: TextIO,
     *,

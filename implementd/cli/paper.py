@@ -14,35 +14,31 @@ import argparse
 from implementd.cli.sim import default_scenario_dir
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    paper = subparsers.add_parser(
-        "paper", help="reproduce the paper's experiments in the simulator"
-    )
-    paper.add_argument(
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
         "--scenarios", default=str(default_scenario_dir()), help="scenario directory"
     )
-    paper.add_argument("--out", default="out/paper", help="directory for telemetry and figures")
-    paper.add_argument(
+    parser.add_argument("--out", default="out/paper", help="directory for telemetry and figures")
+    parser.add_argument(
         "--fields",
         action="store_true",
         help="also the sliding/slope/outage tables (law x condition, plain and compensated)",
     )
-    paper.add_argument("--workers", type=int, default=1, help="--fields: processes to use")
-    paper.add_argument(
+    parser.add_argument("--workers", type=int, default=1, help="--fields: processes to use")
+    parser.add_argument(
         "--strict", action="store_true", help="exit 1 when a claim of the paper is not reproduced"
     )
-    paper.add_argument(
+    parser.add_argument(
         "--no-limits",
         dest="limits",
         action="store_false",
         help="skip issue 12's study (each law against the offline limit on four fields)",
     )
-    paper.add_argument(
+    parser.add_argument(
         "--slip",
         action="store_true",
         help="add the study's second condition: a 2 deg side-slip no law is told about",
     )
-    paper.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:

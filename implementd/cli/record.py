@@ -22,14 +22,6 @@ EXIT_OK, EXIT_NOTHING, EXIT_USAGE = 0, 1, 2
 POINT_CHOICES: tuple[str, ...] = ("rear-axle", "tool")
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    parser = subparsers.add_parser(
-        "record", help="record the driven path as a path CSV (teach and repeat)"
-    )
-    add_arguments(parser)
-    parser.set_defaults(handler=run)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", help="path CSV to write (lat,lon,height, WGS84)")
     parser.add_argument(

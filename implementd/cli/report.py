@@ -11,13 +11,9 @@ from __future__ import annotations
 import argparse
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    report = subparsers.add_parser(
-        "report", help="draw the paper's figures from telemetry CSV files"
-    )
-    report.add_argument("files", nargs="+", help="telemetry CSV files")
-    report.add_argument("-o", "--output", required=True, help="directory for the PNG figures")
-    report.set_defaults(handler=run)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("files", nargs="+", help="telemetry CSV files")
+    parser.add_argument("-o", "--output", required=True, help="directory for the PNG figures")
 
 
 def run(args: argparse.Namespace) -> int:

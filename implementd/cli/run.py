@@ -21,8 +21,7 @@ if TYPE_CHECKING:
     from implementd.formats.config import DaemonConfig
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    parser = subparsers.add_parser("run", help="run the steering daemon")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="daemon configuration TOML")
     parser.add_argument(
         "--log-level",
@@ -36,7 +35,6 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
     logs.add_argument(
         "--console-logs", action="store_false", dest="json_logs", help="human-readable logs"
     )
-    parser.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:

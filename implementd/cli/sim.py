@@ -46,56 +46,54 @@ def pick_run(scenario_file: str, law_name: str | None) -> tuple[Scenario, Run]:
     return scenario, run
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    sim = subparsers.add_parser("sim", help="run a scenario in the offline simulator")
-    sim.add_argument("scenario", help="scenario TOML file (see config/scenarios)")
-    sim.add_argument(
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", help="scenario TOML file (see config/scenarios)")
+    parser.add_argument(
         "--law",
         choices=[*LAW_NAMES, "optimal"],
         help="run only this law (optimal: the offline limit, not a law)",
     )
-    sim.add_argument("--ts", type=float, help="implement Ts (m, > 0 ahead of the rear axle)")
-    sim.add_argument("--ty", type=float, help="implement Ty (m, > 0 left of the rear axle)")
-    sim.add_argument("--seed", type=int, help="override the sensors' random seed")
-    sim.add_argument(
+    parser.add_argument("--ts", type=float, help="implement Ts (m, > 0 ahead of the rear axle)")
+    parser.add_argument("--ty", type=float, help="implement Ty (m, > 0 left of the rear axle)")
+    parser.add_argument("--seed", type=int, help="override the sensors' random seed")
+    parser.add_argument(
         "--slip-compensation",
         action="store_true",
         help="extended-model laws with the sliding observer (plain until it converges)",
     )
-    sim.add_argument(
+    parser.add_argument(
         "--band",
         type=float,
         help="FAIL when the true |y_T| leaves this band (m; default the scenario's judge.band, "
         "else its supervisor.max_tool_error)",
     )
-    sim.add_argument(
+    parser.add_argument(
         "--max-saturation",
         type=float,
         help="FAIL when the command stays saturated longer (s; default judge.max_saturation)",
     )
-    sim.add_argument(
+    parser.add_argument(
         "--out",
         help="telemetry CSV; with several runs one file per run, named after what varies "
         "(law, Ts, Ty, and speed, grip, seed, slip when a run sets them)",
     )
-    sim.add_argument(
+    parser.add_argument(
         "--force", action="store_true", help="overwrite telemetry files that already exist"
     )
-    sim.add_argument(
+    parser.add_argument(
         "--live", action="store_true", help="run in real time against a daemon (pty + CAN)"
     )
-    sim.add_argument(
+    parser.add_argument(
         "--serial-link", default="/tmp/implementd-gnss", help="--live: symlink to the GNSS pty"
     )
-    sim.add_argument("--can-interface", default="socketcan", help="--live: python-can interface")
-    sim.add_argument("--can-channel", default="vcan0", help="--live: CAN channel")
-    sim.add_argument(
+    parser.add_argument("--can-interface", default="socketcan", help="--live: python-can interface")
+    parser.add_argument("--can-channel", default="vcan0", help="--live: CAN channel")
+    parser.add_argument(
         "--speed",
         type=float,
         help="forward speed (m/s, 0.05..15) replacing every segment's; default the scenario's",
     )
-    sim.add_argument("--duration", type=float, help="--live: stop after this many seconds")
-    sim.set_defaults(handler=run)
+    parser.add_argument("--duration", type=float, help="--live: stop after this many seconds")
 
 
 SEED_RANGE = (0, 2**32 - 1)  # the scenario's sensors.seed
