@@ -533,16 +533,22 @@ def check_config(
     return code, checks, err
 
 
-def test_an_empty_path_file_key_is_a_config_error_not_a_directory(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize(
+    ("table", "hint"),
+    [
+        ("path", "leave the key out to start without a path"),
+        ("telemetry", "leave the key out to write no telemetry"),
+    ],
+)
+@pytest.mark.parametrize("name", ['""', '"  "'])
+def test_an_empty_file_key_is_a_config_error_not_a_directory(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], table: str, hint: str, name: str
 ) -> None:
     code, stdout, err = run_main(
-        ["check-config", str(write_config(tmp_path, '[path]\nfile = ""'))], capsys
+        ["check-config", str(write_config(tmp_path, f"[{table}]\nfile = {name}"))], capsys
     )
     assert (code, stdout) == (2, "")
-    assert one_error_line(err) == (
-        "implementd: error: path.file: is empty: leave the key out to start without a path"
-    )
+    assert one_error_line(err) == f"implementd: error: {table}.file: is empty: {hint}"
 
 
 def start_daemon_expecting_a_refusal(config: Path) -> tuple[int | None, str]:

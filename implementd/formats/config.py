@@ -211,6 +211,18 @@ def _resolve_optional(base: Path, text: str) -> Path:
     return Path("") if text == "" else _resolve(base, text)
 
 
+def _optional_file(table: Table, base: Path, if_empty: str) -> Path | None:
+    """``table``'s ``file`` resolved against ``base``, None without the key. A blank name is
+    refused, ``if_empty`` saying what to do instead: "" would resolve to the configuration's own
+    directory (which the telemetry rotation would rename away)."""
+    if "file" not in table:
+        return None
+    name = table.string("file")
+    if not name.strip():
+        raise table.fail("file", f"is empty: {if_empty}")
+    return _resolve(base, name)
+
+
 def parse_config(root: Table, base: Path) -> DaemonConfig:
     gt = root.table("gnss")
     gnss = GnssConfig(
@@ -295,21 +307,16 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
     st.finish()
 
     tt = root.table("telemetry")
-    if "file" in tt and not tt.string("file").strip():
-        # "" would resolve to this file's directory, which the telemetry rotation renames away
-        raise tt.fail("file", "is empty: leave the key out to write no telemetry")
     telemetry = TelemetryConfig(
-        file=_resolve(base, tt.string("file")) if "file" in tt else None,
+        file=_optional_file(tt, base, "leave the key out to write no telemetry"),
         max_bytes=tt.integer("max_bytes", 50_000_000, low=100_000, high=10_000_000_000),
         backups=tt.integer("backups", 5, low=0, high=100),
     )
     tt.finish()
 
     pt = root.table("path")
-    if "file" in pt and not pt.string("file").strip():
-        raise pt.fail("file", "is empty: leave the key out to start without a path")
     path = PathConfig(
-        file=_resolve(base, pt.string("file")) if "file" in pt else None,
+        file=_optional_file(pt, base, "leave the key out to start without a path"),
         spacing=pt.number("spacing", 0.1, low=0.01, high=1.0, unit="m"),
         smoothing_length=pt.number("smoothing_length", 4.0, low=0.0, high=50.0, unit="m"),
         capture_distance=pt.number("capture_distance", 5.0, low=0.1, high=100.0, unit="m"),
