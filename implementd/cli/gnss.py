@@ -42,7 +42,7 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, TextIO
 
 from implementd.errors import ImplementdError
@@ -151,6 +151,12 @@ def event_record(event: NmeaEvent) -> dict[str, Any]:
     }
 
 
+def _counters_under(counters: Mapping[str, int], group: str) -> dict[str, int]:
+    """The receiver's ``<group>.<name>`` counters by name, in the receiver's order."""
+    prefix = f"{group}."
+    return {k.removeprefix(prefix): v for k, v in counters.items() if k.startswith(prefix)}
+
+
 def _write(out: TextIO, record: dict[str, Any]) -> None:
     out.write(json.dumps(record, separators=(",", ":")) + "\n")
 
@@ -198,22 +204,22 @@ def _decode_file(
         "bytes": offset,
         "comments": comments,
         "lines": stats.get("lines", 0),
-        "accepted": {k[9:]: v for k, v in stats.items() if k.startswith("accepted.")},
+        "accepted": _counters_under(stats, "accepted"),
         "rejected": {r.value: stats.get(f"rejected.{r.value}", 0) for r in RejectReason},
-        "ignored": {k[8:]: v for k, v in stats.items() if k.startswith("ignored.")},
+        "ignored": _counters_under(stats, "ignored"),
         "bytes_discarded": stats["bytes_discarded"],
         "nul_after_dollar": stats.get("nul_after_dollar", 0),
     }
     if isinstance(receiver, GnssReceiver):
-        ubx = {k[4:]: v for k, v in stats.items() if k.startswith("ubx.")}
+        ubx = _counters_under(stats, "ubx")
         summary["ubx"] = {
             "frames": ubx["frames"],
-            "accepted": {k[9:]: v for k, v in ubx.items() if k.startswith("accepted.")},
-            "rejected": {k[9:]: v for k, v in ubx.items() if k.startswith("rejected.")},
-            "ignored": {k[8:]: v for k, v in ubx.items() if k.startswith("ignored.")},
+            "accepted": _counters_under(ubx, "accepted"),
+            "rejected": _counters_under(ubx, "rejected"),
+            "ignored": _counters_under(ubx, "ignored"),
             "bytes_discarded": ubx["bytes_discarded"],
         }
-        summary["superseded"] = {k[11:]: v for k, v in stats.items() if k.startswith("superseded.")}
+        summary["superseded"] = _counters_under(stats, "superseded")
     _write(out, summary)
     # UTF-16 text: every '$' is followed by a NUL and nothing decodes (binary between
     # sentences, as in a u-blox log, has some such lines beside decoded ones)
