@@ -42,7 +42,7 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, TextIO
 
 from implementd.errors import ImplementdError
@@ -56,33 +56,34 @@ from implementd.protocol.nmea import (
     SpeedReading,
 )
 
-__all__ = ["EXIT_OK", "EXIT_UNREADABLE", "add_arguments", "event_record", "run"]
+__all__ = [
+    "EXIT_OK",
+    "EXIT_UNREADABLE",
+    "add_arguments",
+    "add_decode_arguments",
+    "decode",
+    "event_record",
+    "run",
+]
 
 EXIT_OK = 0
 EXIT_UNREADABLE = 2
 _CHUNK = 65536
 
 
-def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    gnss = subparsers.add_parser("gnss", help="GNSS tools")
-    gnss_sub = gnss.add_subparsers(dest="gnss_command", required=True)
-    decode = gnss_sub.add_parser(
-        "decode", help="decode NMEA/UBX logs: one JSON line per fix, heading or speed"
-    )
-    add_arguments(decode)
-    decode.set_defaults(
-        handler=lambda args: run(
-            args.files, sys.stdout, max_line_length=args.max_line_length, protocol=args.protocol
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``implementd gnss``'s tools: ``decode`` (:func:`add_decode_arguments`)."""
+    tools = parser.add_subparsers(dest="gnss_command", required=True)
+    add_decode_arguments(
+        tools.add_parser(
+            "decode", help="decode NMEA/UBX logs: one JSON line per fix, heading or speed"
         )
     )
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``gnss decode``: ``args.files``, ``args.max_line_length``, ``args.protocol``.
-
-    Wire as ``run(args.files, sys.stdout, max_line_length=args.max_line_length,
-    protocol=args.protocol)``.
-    """
+def add_decode_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``gnss decode``: ``args.files``, ``args.max_line_length``, ``args.protocol``
+    (:func:`run` passes them to :func:`decode`)."""
     parser.add_argument("files", nargs="+", metavar="FILE", help="NMEA capture(s) to decode")
     parser.add_argument(
         "--max-line-length",
@@ -150,6 +151,12 @@ def event_record(event: NmeaEvent) -> dict[str, Any]:
     }
 
 
+def _counters_under(counters: Mapping[str, int], group: str) -> dict[str, int]:
+    """The receiver's ``<group>.<name>`` counters by name, in the receiver's order."""
+    prefix = f"{group}."
+    return {k.removeprefix(prefix): v for k, v in counters.items() if k.startswith(prefix)}
+
+
 def _write(out: TextIO, record: dict[str, Any]) -> None:
     out.write(json.dumps(record, separators=(",", ":")) + "\n")
 
@@ -197,22 +204,22 @@ def _decode_file(
         "bytes": offset,
         "comments": comments,
         "lines": stats.get("lines", 0),
-        "accepted": {k[9:]: v for k, v in stats.items() if k.startswith("accepted.")},
+        "accepted": _counters_under(stats, "accepted"),
         "rejected": {r.value: stats.get(f"rejected.{r.value}", 0) for r in RejectReason},
-        "ignored": {k[8:]: v for k, v in stats.items() if k.startswith("ignored.")},
+        "ignored": _counters_under(stats, "ignored"),
         "bytes_discarded": stats["bytes_discarded"],
         "nul_after_dollar": stats.get("nul_after_dollar", 0),
     }
     if isinstance(receiver, GnssReceiver):
-        ubx = {k[4:]: v for k, v in stats.items() if k.startswith("ubx.")}
+        ubx = _counters_under(stats, "ubx")
         summary["ubx"] = {
             "frames": ubx["frames"],
-            "accepted": {k[9:]: v for k, v in ubx.items() if k.startswith("accepted.")},
-            "rejected": {k[9:]: v for k, v in ubx.items() if k.startswith("rejected.")},
-            "ignored": {k[8:]: v for k, v in ubx.items() if k.startswith("ignored.")},
+            "accepted": _counters_under(ubx, "accepted"),
+            "rejected": _counters_under(ubx, "rejected"),
+            "ignored": _counters_under(ubx, "ignored"),
             "bytes_discarded": ubx["bytes_discarded"],
         }
-        summary["superseded"] = {k[11:]: v for k, v in stats.items() if k.startswith("superseded.")}
+        summary["superseded"] = _counters_under(stats, "superseded")
     _write(out, summary)
     # UTF-16 text: every '$' is followed by a NUL and nothing decodes (binary between
     # sentences, as in a u-blox log, has some such lines beside decoded ones)
@@ -222,7 +229,14 @@ def _decode_file(
     return wide, "UTF-32" if b"$\x00\x00\x00" in first else "UTF-16"
 
 
-def run(
+def run(args: argparse.Namespace) -> int:
+    """``implementd gnss decode``: the named files to stdout."""
+    return decode(
+        args.files, sys.stdout, max_line_length=args.max_line_length, protocol=args.protocol
+    )
+
+
+def decode(
     files: Sequence[str | os.PathLike[str]],
     out: TextIO,
     *,
