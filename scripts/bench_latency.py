@@ -626,11 +626,17 @@ def spawn_writer(master: int, t0: float, duration: float, rate: float) -> subpro
 async def run_baseline(
     args: argparse.Namespace, rate: float, selector: str, sched: str
 ) -> RunResult:
-    """No daemon: the same deadline loop doing nothing, and a bare reader of the same pty.
+    """No daemon: the daemon's wake-ups and I/O without its work.
 
-    What the platform (kernel, event loop, Python) gives under the same load, scheduling and
-    selector: the floor under the daemon's own figures.
+    A deadline loop at the same rate (timer callbacks, as the daemon's ticks) that reads the
+    vehicle side's CAN frames from the same generator with ``recv(0)`` and sends one frame a
+    tick, and a bare reader of the same pty. What the platform (kernel, event loop, Python,
+    python-can's virtual bus) gives under the same load, scheduling and selector: the floor
+    under the daemon's own figures, CPU included (the generator thread's CPU is subtracted as
+    in the daemon's run; the GNSS writer is a child process).
     """
+    import can
+
     result = RunResult(rate, selector, args.load, load_average(), "", sched=sched)
     loop = asyncio.get_running_loop()
     master, slave = os.openpty()
@@ -646,43 +652,55 @@ async def run_baseline(
         reads.append((time.monotonic(), data.count(b"\n")))
 
     loop.add_reader(slave, on_readable)
+    channel = f"bench-baseline-{os.getpid()}-{int(time.monotonic())}"
+    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    generator = FrameGenerator(channel, ROOT / "dbc" / "implementd.dbc")
+    generator.start()
+    frame = can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False)
     t0 = time.monotonic() + 0.2
     writer = spawn_writer(master, t0, args.warmup + args.duration + 1.0, args.gnss_rate)
     os.close(master)
     recording = False
+    period = 1.0 / rate
+    start = loop.time()
+    index = 0
+    timer: asyncio.TimerHandle | None = None
 
-    async def ticks() -> None:
-        period = 1.0 / rate
-        start = loop.time()
-        index = 0
-        while True:
-            index += 1
-            deadline = start + index * period
-            delay = deadline - loop.time()
-            if delay > 0.0:
-                await asyncio.sleep(delay)
-            lateness = loop.time() - deadline
-            if lateness > period:
-                skipped = math.floor(lateness / period)
-                result.overruns += skipped if recording else 0
-                index += skipped
-            if recording:
-                result.lateness.append(max(0.0, lateness))
+    def tick() -> None:
+        nonlocal index, timer
+        deadline = start + index * period
+        lateness = loop.time() - deadline
+        if lateness > period:
+            skipped = math.floor(lateness / period)
+            result.overruns += skipped if recording else 0
+            index += skipped
+        if recording:
+            result.lateness.append(max(0.0, lateness))
+        while bus.recv(0.0) is not None:
+            pass
+        bus.send(frame)
+        index += 1
+        timer = loop.call_at(start + index * period, tick)
 
-    task = asyncio.create_task(ticks())
+    index = 1
+    timer = loop.call_at(start + period, tick)
+    main_thread = threading.current_thread()
     try:
         await asyncio.sleep(max(0.0, t0 + args.warmup - time.monotonic()))
         w0 = time.monotonic()
         busy0 = proc_stat()
+        proc0, gen0, main0 = process_cpu(), thread_cpu(generator), thread_cpu(main_thread)
         recording = True
         await asyncio.sleep(args.duration)
         recording = False
         w1 = time.monotonic()
         busy1 = proc_stat()
+        proc1, gen1, main1 = process_cpu(), thread_cpu(generator), thread_cpu(main_thread)
     finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
+        if timer is not None:
+            timer.cancel()
+        generator.close()
+        bus.shutdown()
         out, _ = await loop.run_in_executor(None, writer.communicate)
         loop.remove_reader(slave)
         os.close(slave)
@@ -692,6 +710,8 @@ async def run_baseline(
     result.cpu = {
         "machine_busy": 100.0 * (busy1[0] - busy0[0]) / ticks_total,
         "machine_steal": 100.0 * (busy1[1] - busy0[1]) / ticks_total,
+        "process": 100.0 * ((proc1 - proc0) - (gen1 - gen0)) / (w1 - w0),
+        "loop_thread": 100.0 * (main1 - main0) / (w1 - w0),
     }
     # The k-th completed line read is the k-th sentence written (GGA, HDT, GGA, ...).
     arrivals = [t for t, n in reads for _ in range(n)]
@@ -707,8 +727,9 @@ async def run_baseline(
 def print_baseline(r: RunResult, args: argparse.Namespace) -> None:
     print()
     print(
-        f"== baseline, no daemon: a bare deadline loop at {r.rate:g} Hz and a bare reader of the "
-        f"pty, selector {r.selector}, scheduling {r.sched}, load {r.load}: {r.window:.1f} s; "
+        f"== baseline, no daemon: a bare deadline loop at {r.rate:g} Hz (the generator's CAN "
+        f"frames read, one frame sent a tick) and a bare reader of the pty, selector "
+        f"{r.selector}, scheduling {r.sched}, load {r.load}: {r.window:.1f} s; "
         f"load average {r.load_start} -> {r.load_end}"
     )
     print(f"   {'measure (ms)':<44} {'n':>6} {'p50':>7} {'p99':>7} {'p99.9':>7} {'max':>7}")
@@ -722,6 +743,11 @@ def print_baseline(r: RunResult, args: argparse.Namespace) -> None:
             f"   {name:<44} {p['n']:>6} {p['p50']:>7.3f} {p['p99']:>7.3f} {p['p999']:>7.3f}"
             f" {p['max']:>7.3f}"
         )
+    print(
+        f"   CPU (% of one core): bare loop {r.cpu['process']:.2f} (event-loop thread "
+        f"{r.cpu['loop_thread']:.2f}): the daemon's wake-ups and I/O without its work, the floor "
+        "under its figure"
+    )
     print(
         f"   machine over the window: {r.cpu['machine_busy']:.0f}% of all {os.cpu_count()} CPUs "
         f"busy, {r.cpu['machine_steal']:.1f}% stolen by the hypervisor"
