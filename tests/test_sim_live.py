@@ -36,6 +36,7 @@ from implementd.protocol.can import (
     SteeringReading,
 )
 from implementd.protocol.nmea import GgaFix, HeadingReading, NmeaReceiver
+from implementd.sim.demo import write_daemon_config
 from implementd.sim.live import (
     DEFAULT_DATUM,
     DEFAULT_DBC,
@@ -776,3 +777,28 @@ def test_ecu_engaged_only_when_every_condition_holds(events: list[tuple[str, flo
             assert d.request == hold  # one latched angle per manual stretch
         if ecu.override:
             assert not d.engaged
+
+
+def test_an_installed_dbc_is_the_simulators_default(
+    scenario: Scenario, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A non-editable install has no source tree's dbc/: the live simulator and the demo's
+    daemon configuration take ``<prefix>/share/implementd/implementd.dbc``, as the daemon does."""
+    share = tmp_path / "prefix" / "share" / "implementd"
+    share.mkdir(parents=True)
+    installed = share / "implementd.dbc"
+    installed.write_bytes(DEFAULT_DBC.read_bytes())
+    monkeypatch.setattr("sys.prefix", str(tmp_path / "prefix"))
+    assert live_settings(tmp_path).dbc == installed
+    config_file = tmp_path / "implementd.toml"
+    write_daemon_config(
+        config_file,
+        serial_link=tmp_path / "tty",
+        can_interface="virtual",
+        can_channel="unused",
+        path_file=tmp_path / "path.csv",
+        scenario=scenario,
+        run=scenario.runs[0],
+        control_rate=scenario.control_rate,
+    )
+    assert f'dbc = "{installed}"' in config_file.read_text(encoding="utf-8")

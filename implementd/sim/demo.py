@@ -24,14 +24,13 @@ from implementd.core.connection import Snapshot
 from implementd.core.geodesy import Datum
 from implementd.core.path import Path
 from implementd.core.supervisor import Mode
-from implementd.formats.config import DaemonConfig, load_config
+from implementd.formats.config import DaemonConfig, default_dbc, load_config
 from implementd.io.daemon import Daemon
 from implementd.sim.live import LiveReport, LiveSettings, LiveVehicle
 from implementd.sim.offline import ErrorStats, RunResult, error_stats, simulate, tool_errors
 from implementd.sim.peer import DEFAULT_DATUM as DEFAULT_DATUM  # the daemon's must be the same
 from implementd.sim.scenario import DaemonLimits, Run, Scenario
 
-REPO_ROOT = FilePath(__file__).resolve().parents[2]
 # The demo daemon's [supervisor] deviations and debounce; its offline twin is judged with them.
 DEMO_SUPERVISOR = DaemonLimits(fix_debounce=0.5, capture_distance=2.0, max_tool_error=1.0)
 
@@ -99,7 +98,7 @@ receiver_latency = 0.0
 [can]
 interface = "{can_interface}"
 channel = "{can_channel}"
-dbc = "{REPO_ROOT / "dbc" / "implementd.dbc"}"
+dbc = "{default_dbc()}"
 protocol = "{protocol}"
 
 [isobus]

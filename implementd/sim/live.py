@@ -55,6 +55,7 @@ import structlog
 
 from implementd.core.geodesy import Datum, enu_to_geodetic
 from implementd.errors import ConfigError
+from implementd.formats.config import default_dbc
 from implementd.formats.telemetry import TelemetryRow
 from implementd.io.dbc_file import load_protocol
 from implementd.protocol.can import (
@@ -125,7 +126,7 @@ class LiveSettings:
     can_interface: str = "virtual"
     can_channel: str = "implementd"
     can_bitrate: int = 500_000
-    dbc: Path = DEFAULT_DBC
+    dbc: Path = field(default_factory=default_dbc)
     datum: Datum | None = None
     physics_rate: float = 100.0
     encoder_rate: float = 100.0

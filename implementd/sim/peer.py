@@ -45,7 +45,6 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
-from pathlib import Path
 from typing import Final, Protocol
 
 import can
@@ -55,6 +54,7 @@ from implementd.core.angles import yaw_to_heading_deg
 from implementd.core.estimation import LeverArm, Pose2D, antenna_from_rear_axle
 from implementd.core.geodesy import Datum, enu_to_geodetic
 from implementd.errors import CanEncodeError, ConfigError
+from implementd.formats.config import default_dbc
 from implementd.protocol.can import (
     CanProtocol,
     CanReceiver,
@@ -87,7 +87,9 @@ __all__ = [
     "epoch_sentences",
 ]
 
-DEFAULT_DBC: Final = Path(__file__).resolve().parents[2] / "dbc" / "implementd.dbc"
+# The installed DBC (<prefix>/share/implementd) when there is one, as the daemon finds it; a
+# path from this file into the source tree is missing from every non-editable install.
+DEFAULT_DBC: Final = default_dbc()
 DEFAULT_DATUM: Final = Datum(45.7597, 3.1106, 400.0)
 SECONDS_PER_DAY: Final = 86400.0
 MAX_RATE: Final = 1000.0  # Hz, any sensor schedule
