@@ -420,9 +420,6 @@ class Connection:
             0,
         )
         self._ignored: dict[str, int] = {}
-        # sum(vehicle.rejections.values()), recounted only after a frame was received (the
-        # protocol counts its rejections in receive()); None = to recount.
-        self._rejected: int | None = None
         period = vehicle.status_period
         self._status_period = period
         self._next_status_at: float | None = None
@@ -572,7 +569,6 @@ class Connection:
         if msg.is_error_frame and math.isfinite(at):
             self.bus_health.on_error_frame(msg, at)
             return
-        self._rejected = None  # the protocol may count a rejection: recount at the next tick
         verdict = self.vehicle.receive(msg, at)
         reading = verdict.reading
         if reading is None:
@@ -654,23 +650,11 @@ class Connection:
 
     def tick(self, now: float) -> Snapshot:
         """Decide for ``now``: the frames to send and everything the decision was made from."""
-        # The hot path (100 Hz): the helpers above (measured_angle, estimate,
-        # _heading_uncertain) are written out here, named tuples are unpacked by position and
-        # what changes only with the settings or the path is read from _in_force.
+        # What changes only with the settings or the path is read from _in_force.
         self._ticks += 1
-        steering = self._steering
-        steering_angle = measured = None
-        if steering is not None:
-            steering_angle = steering.angle
-            if not now - steering.received_at > self._encoder_max_age:
-                measured = steering_angle
-        can_speed = self._speed
+        measured = self.measured_angle(now)
+        estimate = self.estimate(now)
         estimator = self.estimator
-        estimate = estimator.predict(
-            now,
-            steering_angle=steering_angle,
-            can_speed=None if can_speed is None else can_speed.speed,
-        )
         controller, settings, h5_ok, path = self._in_force
         sliding = self.sliding
         pose: Pose2D | None = None
@@ -678,8 +662,8 @@ class Connection:
         y = yaw = est_speed = age = None
         if estimate is not None:
             self._jumped = False
-            pose, est_speed, _, _, epoch = estimate
-            x, y, yaw, age = pose.x, pose.y, pose.yaw, now - epoch.valid_at  # age: at is now
+            pose, est_speed = estimate.pose, estimate.speed
+            x, y, yaw, age = pose.x, pose.y, pose.yaw, estimate.age
             if est_speed is not None and measured is not None:
                 sliding.predict(est_speed, measured, now)
         slip = sliding.estimate()
@@ -721,13 +705,7 @@ class Connection:
             available, override, ecu_fault = ecu.autosteer_available, ecu.override, ecu.fault
         health = self.bus_health
         can_state = health.state
-        law_reason, speed_too_low = law_refusal(cannot, None if fault is None else fault.value)
-        # The mapping of supervisor_inputs() (the simulator's; the same inputs, tested), from
-        # the values flattened above: by position, in SupervisorInputs' order.
-        inputs = SupervisorInputs(
-            estimator.gnss_at,  # gnss_at
-            estimator.fix_quality,  # fix_quality
-            estimator.heading_at,  # heading_at
+        can_side = CanInputs(
             encoder.fresh_at,  # encoder_at
             encoder.value_ok and not self._steering_implausible,  # encoder_valid
             input_status(_SPEED).accepted_at,  # speed_at
@@ -738,15 +716,16 @@ class Connection:
             ecu_fault,  # ecu_fault
             can_state,  # can_state
             health.last_send_failure_at,  # can_send_failed_at
-            controller is not None,  # path_loaded
-            path_status,  # path_status
-            lateral,  # lateral
-            tool,  # tool_lateral
-            law_reason,  # law_cannot_command
-            speed_too_low,  # law_speed_too_low
-            h5_ok,  # h5_ok
-            self._motion is not None and self._heading_uncertain(),  # heading_uncertain
-            self._jumped,  # position_jump
+        )
+        inputs = supervisor_inputs(
+            estimator,
+            result,
+            can_side,
+            path_loaded=controller is not None,
+            sliding_fault=None if fault is None else fault.value,
+            h5_ok=h5_ok,
+            heading_uncertain=self._heading_uncertain(),
+            position_jump=self._jumped,
         )
         decision = self.supervisor.step(inputs, now)
         # Disabled frames carry the measured angle; once the encoder is stale, the last one it
@@ -754,7 +733,8 @@ class Connection:
         if measured is not None:
             angle = measured
         else:
-            angle = steering_angle if steering_angle is not None else 0.0
+            last = self._steering_angle()
+            angle = last if last is not None else 0.0
         enabled = False
         kind = decision.command
         if kind is _LAW:
@@ -773,9 +753,6 @@ class Connection:
         mode = decision.mode
         if self._status_due(now):
             frames = frames + self._status_frames(mode, first_fault, tool, settings)
-        rejected = self._rejected
-        if rejected is None:
-            rejected = self._rejected = sum(vehicle.rejections.values())
         state = slip.state
         idle = state is _IDLE
         snapshot = Snapshot(
@@ -815,7 +792,7 @@ class Connection:
             can_state,  # can_state
             self._ticks,  # ticks
             estimator.epochs_paired,  # epochs
-            rejected + health.error_frames,  # can_rejected
+            sum(vehicle.rejections.values()) + health.error_frames,  # can_rejected
             health.sends_failed,  # sends_failed
             None if idle else slip.beta_rear,  # beta_rear
             None if idle else slip.beta_front,  # beta_front

@@ -343,7 +343,7 @@ class PoseEstimator:
         config = self._config
         if dt < 0.0 or dt > config.max_prediction:
             return None
-        speed = can_speed if config.speed_from_can else self._fix_speed  # as speed() (per tick)
+        speed = self.speed(can_speed)
         pose = epoch.rear_axle
         if speed is not None and steering_angle is not None and dt > 0.0:
             pose = propagate(pose, speed, steering_angle, config.wheelbase, dt)

@@ -406,8 +406,7 @@ def _field_raw(word: int, shift: int, mask: int, sign: int) -> int:
     """One field of a payload read as a little-endian integer ``word``.
 
     ``sign`` is the field's sign bit (0 if unsigned): ``(x ^ sign) - sign`` is the two's
-    complement value without a branch, and leaves an unsigned field as it is. The receive path
-    inlines this expression (a call per field costs as much as the arithmetic).
+    complement value without a branch, and leaves an unsigned field as it is.
     """
     return (((word >> shift) & mask) ^ sign) - sign
 
@@ -933,7 +932,7 @@ def _reading_builder(codec: _MessageCodec) -> _ReadingBuilder:
         a_shift, a_mask, a_sign, a_scale, a_offset, a_si = physical("WHEEL_ANGLE")
 
         def steering(word: int, counter: int, t: float) -> Reading:
-            raw = (((word >> a_shift) & a_mask) ^ a_sign) - a_sign
+            raw = _field_raw(word, a_shift, a_mask, a_sign)
             return SteeringReading((raw * a_scale + a_offset) * a_si, counter, t)
 
         return steering
@@ -941,7 +940,7 @@ def _reading_builder(codec: _MessageCodec) -> _ReadingBuilder:
         v_shift, v_mask, v_sign, v_scale, v_offset, v_si = physical("SPEED")
 
         def speed(word: int, counter: int, t: float) -> Reading:
-            raw = (((word >> v_shift) & v_mask) ^ v_sign) - v_sign
+            raw = _field_raw(word, v_shift, v_mask, v_sign)
             return SpeedReading((raw * v_scale + v_offset) * v_si, counter, t)
 
         return speed
@@ -1436,7 +1435,7 @@ class CanReceiver:
             track.last_invalid_at = received_at
             return self._reject(RejectReason.INVALID_FLAG, track, kind, fresh=True)
         for shift, mask, sign, lo, hi, choices in plan.ranged:
-            value = (((word >> shift) & mask) ^ sign) - sign  # _field_raw, inlined
+            value = _field_raw(word, shift, mask, sign)
             if value not in choices if choices is not None else not lo <= value <= hi:
                 return self._reject(RejectReason.OUT_OF_RANGE, track, kind, fresh=True)
 

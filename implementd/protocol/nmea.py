@@ -789,12 +789,9 @@ class NmeaReceiver:
             if state == _HUNT:
                 start = data.find(b"$", pos)
                 if start < 0:
-                    # Usually all that is left is the LF after the CR that ended a line.
-                    if not (pos == n - 1 and data[pos] in _TERMINATORS):
-                        counts["bytes_discarded"] += _non_terminator_count(data[pos:])
+                    counts["bytes_discarded"] += _non_terminator_count(data[pos:])
                     break
-                # Between two lines, likewise, usually just that LF.
-                if start > pos and not (start == pos + 1 and data[pos] in _TERMINATORS):
+                if start > pos:
                     counts["bytes_discarded"] += _non_terminator_count(data[pos:start])
                 buf.clear()
                 buf.append(_DOLLAR)
