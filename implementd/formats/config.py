@@ -336,11 +336,7 @@ def parse_config(root: Table, base: Path) -> DaemonConfig:
     )
     sliding = parse_sliding(root.table("sliding"), vehicle.wheelbase) if "sliding" in root else None
     et = root.table("estimation")
-    max_prediction = (
-        et.number("max_prediction", low=0.01, high=5.0, unit="s")
-        if "max_prediction" in et
-        else None
-    )
+    max_prediction = read_max_prediction(et)
     dead_reckoning_limit(max_prediction, supervisor.gnss_max_age)  # refuses one below GNSS's
     et.finish()
     lt = root.table("logging")
@@ -460,6 +456,15 @@ def _parse_isobus(table: Table) -> IsobusSettings:
     )
     table.finish()
     return settings
+
+
+def read_max_prediction(table: Table) -> float | None:
+    """``[estimation] max_prediction`` (s), which the daemon's configuration and scenarios
+    share; None without the key (the default of
+    :func:`~implementd.core.estimation.dead_reckoning_limit`)."""
+    if "max_prediction" not in table:
+        return None
+    return table.number("max_prediction", low=0.01, high=5.0, unit="s")
 
 
 def read_gains(table: Table) -> Gains:

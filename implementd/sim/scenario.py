@@ -45,6 +45,7 @@ from implementd.formats.config import (
     parse_sliding,
     read_antenna,
     read_gains,
+    read_max_prediction,
     read_steering,
 )
 from implementd.formats.paths import MAX_SEGMENT_NAME
@@ -179,7 +180,7 @@ class DaemonLimits:
 
     def prediction_limit(self, gnss_rate: float) -> float:
         """The estimator's ``max_prediction`` as the daemon would run it (s)."""
-        return dead_reckoning_limit(self.max_prediction, 1.0 / gnss_rate + self.gnss_late)
+        return dead_reckoning_limit(self.max_prediction, self.thresholds(gnss_rate).gnss_max_age)
 
     def thresholds(self, gnss_rate: float) -> SupervisorThresholds:
         """The supervisor's thresholds for a receiver at ``gnss_rate`` Hz (others: defaults)."""
@@ -629,11 +630,7 @@ def _read_daemon(root: Table) -> DaemonLimits:
         gnss_late=sup.number("gnss_late", 0.150, low=0.0, low_open=True, high=10.0, unit="s"),
         min_fix_quality=sup.integer("min_fix_quality", 4, low=1, high=5),
         fix_debounce=sup.number("fix_debounce", 2.0, low=0.0, low_open=True, high=60.0, unit="s"),
-        max_prediction=(
-            est.number("max_prediction", low=0.01, high=5.0, unit="s")
-            if "max_prediction" in est
-            else None
-        ),
+        max_prediction=read_max_prediction(est),
         heading_max_age=sup.number("heading_max_age", 0.3, low=0.001, high=10.0, unit="s"),
         max_tool_error=sup.number("max_tool_error", 0.5, low=0.001, high=50.0, unit="m"),
         capture_distance=sup.number("capture_distance", 1.0, low=0.001, high=50.0, unit="m"),
