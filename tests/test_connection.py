@@ -211,8 +211,7 @@ def test_error_frames_go_to_bus_health_and_are_counted_once(world: Callable[...,
     assert counters.can_rejected == {"error_frame": 1, "unknown_id": 1}
     assert counters.bus["error_frames"] == 1
     assert snap.can_rejected == 2
-    # The tick recounts the protocol's rejections only after a frame: one rejected frame
-    # alone between two ticks still shows in the next one.
+    # One rejected frame alone between two ticks shows in the next one.
     assert w.core.tick(1.2 + 2 * PERIOD).can_rejected == 2
     w.core.on_can_frame(can.Message(arbitration_id=0x7AB, data=bytes(8), is_extended_id=False), 1.3)
     assert w.core.tick(1.2 + 3 * PERIOD).can_rejected == 3
@@ -352,9 +351,8 @@ def _inputs_from_pieces(w: World, snap: Snapshot) -> SupervisorInputs:
 def test_the_tick_gives_the_supervisor_what_supervisor_inputs_maps(
     world: Callable[..., World],
 ) -> None:
-    # The tick builds SupervisorInputs by position from the values it flattened for the
-    # snapshot; the simulator maps a controller result with supervisor_inputs(). One mapping:
-    # the same inputs, with a law command and without a controller result.
+    # The tick and the simulator map a controller result with supervisor_inputs(): the
+    # tick hands it the right pieces, with a law command and without a controller result.
     w = world(lateral=0.2).engaged()
     snap = w.step(1.2)
     assert snap.law_tick is not None
