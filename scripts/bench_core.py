@@ -29,6 +29,12 @@ Each row: the median and minimum over ``--repeats`` batches of the per-call time
 (which includes the ~0.05 us of the timer itself). ``Connection.tick, 10 ms apart`` times the
 same tick with a 10 ms sleep before each call, as the daemon runs it at 100 Hz: the gap lets
 other work evict its code and data from the caches, which the back-to-back rows never see.
+``Connection.tick, G ms busy wait`` (G = 0.1, 1, 10) puts a busy wait of G ms instead of the
+sleep: the process keeps its CPU and touches almost nothing, so what slows those ticks is what
+else the machine runs on the caches meanwhile, not an idle state or this process's own work.
+``reference: ...`` rows time a tick's arithmetic written out in one function, back to back and
+after the same 10 ms busy wait: what the gap costs code that touches little; and each part has
+a row after a 10 ms busy wait too.
 Prints the machine context (Python, cores, load average at start and end): numbers taken while
 other processes load the machine are slower, look at the minimum column then.
 """
@@ -165,7 +171,11 @@ def projection_rows(args: argparse.Namespace) -> list[Row]:
         tracker.project(*points[0])
         project = tracker.project
 
-        def call(i: int, project: Callable[..., object] = project, pts: list = points) -> object:
+        def call(
+            i: int,
+            project: Callable[..., object] = project,
+            pts: list[tuple[float, float, float]] = points,
+        ) -> object:
             return project(*pts[1 + i])
 
         rows.append(
@@ -534,6 +544,68 @@ max_tool_error = 1.0
         return now
 
 
+def busy_wait(seconds: float) -> None:
+    """Spin for ``seconds`` without sleeping: the process keeps its CPU and touches almost
+    nothing, so what a call timed after it loses is what the machine ran on the caches."""
+    perf = time.perf_counter
+    end = perf() + seconds
+    while perf() < end:
+        pass
+
+
+def after_busy_wait(
+    name: str,
+    call: Callable[[int], object],
+    args: argparse.Namespace,
+    *,
+    note: str,
+    gap: float = 0.01,
+    setup: Callable[[int], object] | None = None,
+) -> Row:
+    """``call`` timed with a busy wait of ``gap`` s before each call (after ``setup``, if any),
+    as many calls as the paced tick row."""
+
+    def wait(i: int) -> None:
+        if setup is not None:
+            setup(i)
+        busy_wait(gap)
+
+    return measure(name, call, number=max(50, args.paced // 3), repeats=3, setup=wait, note=note)
+
+
+def fused_reference(x: float, y: float, yaw: float, speed: float) -> float:
+    """A reference, not the daemon's code: about a backstepping tick's arithmetic written out in
+    one function (a lateral error, a heading error, y_T, the law, the clamp) with no calls but
+    math. Its cost after a gap shows how much of the tick's own cost after a gap comes from the
+    amount of code and data a tick touches."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    lateral = -s * (x - 10.0) + c * (y - 0.5)
+    heading = math.atan2(math.sin(yaw - 0.1), math.cos(yaw - 0.1))
+    y_t = lateral + 2.5 * math.sin(heading) + 0.5 * math.cos(heading)
+    u = -0.21 * y_t - 0.63 * math.tan(heading) * speed
+    return max(-0.5, min(0.5, math.atan(2.8 * u / max(speed, 0.1))))
+
+
+def fused_rows(args: argparse.Namespace) -> list[Row]:
+    """``fused_reference`` back to back and after a 10 ms busy wait (as the tick's rows)."""
+
+    def call(i: int) -> object:
+        return fused_reference(1.0 + i * 1e-3, 0.2, 0.05, 1.0)
+
+    return [
+        measure(
+            "reference: one fused function",
+            call,
+            number=args.number,
+            repeats=args.repeats,
+            note="a tick's arithmetic in one function, back to back",
+        ),
+        after_busy_wait(
+            "reference: fused, 10 ms busy wait", call, args, note="the same after a 10 ms busy wait"
+        ),
+    ]
+
+
 def core_rows(args: argparse.Namespace) -> list[Row]:
     period = 0.01
     with tempfile.TemporaryDirectory() as tmp:
@@ -584,6 +656,21 @@ def core_rows(args: argparse.Namespace) -> list[Row]:
             setup=paced,
             note="a 10 ms sleep before each call (100 Hz)",
         )
+        # The same gap as a busy wait instead of a sleep: the process keeps its core and runs
+        # a loop that touches almost nothing, so a tick that is still slower after it was
+        # slowed by what the machine ran on the caches meanwhile (other tenants of a VM's
+        # host), not by an idle state of this CPU or by this process's own work.
+        row_gaps = [
+            after_busy_wait(
+                f"Connection.tick, {gap * 1e3:g} ms busy wait",
+                call,
+                args,
+                gap=gap,
+                setup=setup,
+                note=f"a {gap * 1e3:g} ms busy wait (no sleep) before each call",
+            )
+            for gap in (0.0001, 0.001, 0.01)
+        ]
         snap = world.core.snapshot
         if snap is None or not snap.enabled:
             raise RuntimeError(f"the core let go during the benchmark: {snap}")
@@ -630,7 +717,7 @@ def core_rows(args: argparse.Namespace) -> list[Row]:
             raise RuntimeError(f"epochs were not paired: {dict(counts)}")
         if counts["position_jumps"]:
             raise RuntimeError(f"position jumps: {dict(counts)}")
-    return [row_tick, row_paced, row_hot, *parts, row_gnss]
+    return [row_tick, row_paced, *row_gaps, row_hot, *parts, row_gnss, *fused_rows(args)]
 
 
 def part_rows(args: argparse.Namespace, world: World, snap: Snapshot) -> list[Row]:
@@ -706,7 +793,21 @@ def part_rows(args: argparse.Namespace, world: World, snap: Snapshot) -> list[Ro
     row_encode = measure(
         "  part: encode", encode, number=args.number, repeats=args.repeats, note="STEER_CMD"
     )
-    return [row_projection, row_law, row_supervisor, row_encode]
+    # Each part again after a 10 ms busy wait, as the tick's own row: what each costs with its
+    # code and data no longer in the caches (each row also pays the refill every call pays,
+    # about the fused reference's row).
+    cold = [
+        after_busy_wait(
+            f"  {name}, 10 ms busy wait", call, args, note="alone, after a 10 ms busy wait"
+        )
+        for name, call in (
+            ("projection", project),
+            ("law", law),
+            ("supervisor", supervise),
+            ("encode", encode),
+        )
+    ]
+    return [row_projection, row_law, row_supervisor, row_encode, *cold]
 
 
 def gc_rows(args: argparse.Namespace) -> list[Row]:

@@ -421,7 +421,10 @@ async def run_daemon(
     perf = time.perf_counter
     core_tick = daemon.core.tick
     can_send = daemon.can.send
-    setpoint_id = daemon.protocol.frame_id(MessageKind.STEER_CMD)
+    protocol = daemon.protocol
+    if protocol is None:  # write_config() sets up a DBC vehicle
+        raise RuntimeError("bench_latency: the daemon has no DBC protocol")
+    setpoint_id = protocol.frame_id(MessageKind.STEER_CMD)
 
     def timed_tick(now: float) -> Any:
         began = perf()

@@ -314,6 +314,8 @@ class Soak:
     async def tolerated(self, kind: str) -> str:
         v = self.vehicle
         protocol = self.daemon.protocol
+        if protocol is None:  # the soak's configuration is a DBC vehicle; ISOBUS has no DBC
+            raise RuntimeError("soak: the daemon has no DBC protocol (can.protocol is not dbc)")
         if kind == "can_garbage":
             for i in range(self.rng.randint(20, 200)):
                 choice = self.rng.randrange(4)

@@ -36,8 +36,9 @@ from implementd.formats.config import DaemonConfig, load_config
 from implementd.io.dbc_file import load_protocol
 from implementd.io.files import load_path
 from implementd.protocol.can import CanProtocol
+from implementd.sim.demo import write_daemon_config
 from implementd.sim.peer import DEFAULT_DATUM, PeerSettings, VehicleSide
-from implementd.sim.scenario import Scenario, load_scenario
+from implementd.sim.scenario import Run, Scenario, load_scenario
 
 REPO = FilePath(__file__).resolve().parents[1]
 DATA = REPO / "tests" / "data"
@@ -106,6 +107,25 @@ def make_daemon_config(tmp_path: FilePath) -> Callable[..., DaemonConfig]:
 def daemon_config(make_daemon_config: Callable[..., DaemonConfig]) -> DaemonConfig:
     """DAEMON_CONFIG as it stands: 50 Hz, backstepping."""
     return make_daemon_config()
+
+
+def write_scenario_config(
+    file: FilePath, path_file: FilePath, scenario: Scenario, run: Run, protocol: str = "dbc"
+) -> None:
+    """The demo's daemon configuration for ``scenario``'s ``run`` at the scenario's control
+    rate (:func:`implementd.sim.demo.write_daemon_config`), for a test that feeds the core
+    in-process: it opens no serial port or CAN bus, so their names are placeholders."""
+    write_daemon_config(
+        file,
+        serial_link=file.parent / "tty",
+        can_interface="virtual",
+        can_channel="unused",
+        path_file=path_file,
+        scenario=scenario,
+        run=run,
+        control_rate=scenario.control_rate,
+        protocol=protocol,
+    )
 
 
 @pytest.fixture

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import write_scenario_config
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from structlog.testing import capture_logs
@@ -49,9 +50,9 @@ from implementd.io.telemetry_writer import (
     row_from_snapshot,
 )
 from implementd.protocol.can import CanProtocol, DbcVehicle, RollingCounter
-from implementd.sim.demo import write_daemon_config, write_path_csv
+from implementd.sim.demo import write_path_csv
 from implementd.sim.live import epoch_sentences
-from implementd.sim.offline import start_state
+from implementd.sim.offline import TruthTrackers, start_state, true_tool_error
 from implementd.sim.peer import PeerSettings, VehicleSide
 from implementd.sim.scenario import load_scenario
 from implementd.sim.vehicle import SimulatedVehicle
@@ -687,16 +688,7 @@ def closed_loop(
     path_file = tmp_path / "path.csv"
     write_path_csv(scenario.path, path_file, DATUM)
     config_file = tmp_path / "implementd.toml"
-    write_daemon_config(
-        config_file,
-        serial_link=tmp_path / "tty",
-        can_interface="virtual",
-        can_channel="unused",
-        path_file=path_file,
-        scenario=scenario,
-        run=run_spec,
-        control_rate=scenario.control_rate,
-    )
+    write_scenario_config(config_file, path_file, scenario, run_spec)
     config = load_config(config_file)
     protocol = load_protocol(config.can.dbc)
     path = load_path(path_file, spacing=config.path.spacing, smoothing_length=0.0)
@@ -704,8 +696,7 @@ def closed_loop(
     vehicle = SimulatedVehicle(
         model=scenario.vehicle, sensors=scenario.sensors, state=start_state(scenario, run_spec)
     )
-    truth_o = PathTracker(scenario.path, capture_distance=20.0)
-    truth_t = PathTracker(scenario.path, capture_distance=20.0 + run_spec.implement.reach)
+    trackers = TruthTrackers(scenario, run_spec)
     file = tmp_path / "daemon" / "telemetry.csv"
     truth: list[TelemetryRow] = []
     period = 1.0 / scenario.control_rate
@@ -753,9 +744,7 @@ def closed_loop(
                 core.request_engage(t)
             vehicle.command(output.angle if output.enabled else measured, t)
             pose = vehicle.state.pose
-            match_o = truth_o.project(pose.x, pose.y, pose.yaw)
-            tx, ty = tool_point(pose.x, pose.y, pose.yaw, run_spec.implement)
-            match_t = truth_t.project(tx, ty, pose.yaw)
+            match_o, _tool, match_t = trackers.project(pose)
             assert match_o is not None
             truth.append(
                 TelemetryRow(
@@ -768,9 +757,7 @@ def closed_loop(
                     lat_err=match_o.lateral,
                     ang_err=match_o.angular or 0.0,
                     curvature=match_o.curvature,
-                    tool_err=match_t.lateral
-                    if match_t is not None and match_t.status is MatchStatus.ON_PATH
-                    else None,
+                    tool_err=true_tool_error(match_t),
                     delta_cmd=output.angle if output.enabled else None,
                     delta_meas=measured,
                     v=vehicle.state.speed,

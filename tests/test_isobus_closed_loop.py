@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import write_scenario_config
 
 from implementd.core.connection import Connection
 from implementd.core.inputs import VehicleProtocol
@@ -26,7 +27,7 @@ from implementd.io.daemon import isobus_vehicle
 from implementd.io.dbc_file import load_protocol
 from implementd.io.files import load_path
 from implementd.protocol.can import DbcVehicle
-from implementd.sim.demo import DEFAULT_DATUM, write_daemon_config, write_path_csv
+from implementd.sim.demo import DEFAULT_DATUM, write_path_csv
 from implementd.sim.offline import error_stats
 from implementd.sim.peer import PeerSettings, VehicleSide
 from implementd.sim.plant import SimulatedPlant
@@ -47,17 +48,7 @@ def drive(protocol: str, workdir: Path) -> tuple[np.ndarray, set[str], int]:
     datum = scenario.path.datum or DEFAULT_DATUM
     write_path_csv(scenario.path, path_file, datum)
     config_file = workdir / "implementd.toml"
-    write_daemon_config(
-        config_file,
-        serial_link=workdir / "tty",
-        can_interface="virtual",
-        can_channel="unused",
-        path_file=path_file,
-        scenario=scenario,
-        run=run,
-        control_rate=scenario.control_rate,
-        protocol=protocol,
-    )
+    write_scenario_config(config_file, path_file, scenario, run, protocol)
     config = load_config(config_file)
     assert config.path.file is not None
     path = load_path(config.path.file, spacing=config.path.spacing, smoothing_length=0.0)

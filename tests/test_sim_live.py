@@ -17,6 +17,7 @@ from typing import Any
 import can
 import pytest
 import serial
+from conftest import write_scenario_config
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -36,7 +37,6 @@ from implementd.protocol.can import (
     SteeringReading,
 )
 from implementd.protocol.nmea import GgaFix, HeadingReading, NmeaReceiver
-from implementd.sim.demo import write_daemon_config
 from implementd.sim.live import (
     DEFAULT_DATUM,
     DEFAULT_DBC,
@@ -791,14 +791,5 @@ def test_an_installed_dbc_is_the_simulators_default(
     monkeypatch.setattr("sys.prefix", str(tmp_path / "prefix"))
     assert live_settings(tmp_path).dbc == installed
     config_file = tmp_path / "implementd.toml"
-    write_daemon_config(
-        config_file,
-        serial_link=tmp_path / "tty",
-        can_interface="virtual",
-        can_channel="unused",
-        path_file=tmp_path / "path.csv",
-        scenario=scenario,
-        run=scenario.runs[0],
-        control_rate=scenario.control_rate,
-    )
+    write_scenario_config(config_file, tmp_path / "path.csv", scenario, scenario.runs[0])
     assert f'dbc = "{installed}"' in config_file.read_text(encoding="utf-8")

@@ -281,6 +281,16 @@ class Gains:
         {**BacksteppingGains.RANGES, **ClassicalGains.RANGES}
     )
 
+    def flat(self) -> dict[str, float]:
+        """The gains under the flat keys of :attr:`RANGES`, in that order: k_y, k_theta, kp, kd."""
+        backstepping, classical = self.backstepping, self.classical
+        return {
+            "k_y": backstepping.k_y,
+            "k_theta": backstepping.k_theta,
+            "kp": classical.kp,
+            "kd": classical.kd,
+        }
+
     @classmethod
     def paper(cls) -> Gains:
         """The field-test gains: k_y = 0.21, k_theta = 0.63, classical matched to them."""

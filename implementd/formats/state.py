@@ -70,18 +70,12 @@ class PersistedState:
 
 def state_to_json(state: PersistedState) -> str:
     """The file's text (stable key order, one trailing newline)."""
-    gains = state.gains
     implement = state.implement
     document = {
         "format": FORMAT,
         "version": VERSION,
         "law": state.law.value,
-        "gains": {
-            "k_y": gains.backstepping.k_y,
-            "k_theta": gains.backstepping.k_theta,
-            "kp": gains.classical.kp,
-            "kd": gains.classical.kd,
-        },
+        "gains": state.gains.flat(),
         "implement": {
             "name": implement.name,
             "description": implement.description,

@@ -24,6 +24,7 @@ import structlog
 from structlog.typing import FilteringBoundLogger
 
 from implementd.formats.state import MAX_STATE_BYTES, PersistedState, state_from_json, state_to_json
+from implementd.io.durable import fsync_directory
 
 __all__ = ["StateStore"]
 
@@ -93,18 +94,9 @@ class StateStore:
         except BaseException:
             _unlink_quietly(self.temp_path)
             raise
-        _fsync_directory(self.path.parent)
+        fsync_directory(self.path.parent)  # the rename itself
 
 
 def _unlink_quietly(path: Path) -> None:
     with contextlib.suppress(OSError):
         path.unlink()
-
-
-def _fsync_directory(directory: Path) -> None:
-    # Makes the rename itself durable; without it a power cut may bring back the old file.
-    fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)

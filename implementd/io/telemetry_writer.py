@@ -79,6 +79,7 @@ from implementd.formats.audit import (
     settings_fields,
 )
 from implementd.formats.telemetry import TELEMETRY_HEADER, TelemetryRow, first_fault, meta_path
+from implementd.io.durable import fsync_directory
 
 __all__ = [
     "DAEMON_TELEMETRY_HEADER",
@@ -500,11 +501,7 @@ class TelemetryWriter:
     def _sync_directory(self) -> None:
         # Makes a new or renamed file's directory entry durable (power loss after rotation).
         with contextlib.suppress(OSError):
-            fd = os.open(self._file.parent, os.O_RDONLY | os.O_DIRECTORY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            fsync_directory(self._file.parent)
 
     def _rotate(self) -> None:
         self._close_handle()

@@ -923,27 +923,25 @@ def _reading_builder(codec: _MessageCodec) -> _ReadingBuilder:
     def flag(name: str) -> int:  # the shift of a 1-bit unsigned signal (checked by the specs)
         return layout[name][0]
 
-    def physical(name: str) -> tuple[int, int, int, float, float, float]:
+    def one_signal(
+        name: str, reading: Callable[[float, int, float], SteeringReading | SpeedReading]
+    ) -> _ReadingBuilder:
+        """The builder of a reading that carries one physical signal (wheel angle, speed)."""
+        shift, mask, sign = layout[name]
         sig = codec.signals[name]
-        return (*layout[name], sig.scale, sig.offset, sig.si)
+        scale, offset, si_factor = sig.scale, sig.offset, sig.si
+
+        def build(word: int, counter: int, t: float) -> Reading:
+            raw = _field_raw(word, shift, mask, sign)
+            return reading((raw * scale + offset) * si_factor, counter, t)
+
+        return build
 
     kind = codec.kind
     if kind is MessageKind.STEER_ANGLE_SENSOR:
-        a_shift, a_mask, a_sign, a_scale, a_offset, a_si = physical("WHEEL_ANGLE")
-
-        def steering(word: int, counter: int, t: float) -> Reading:
-            raw = _field_raw(word, a_shift, a_mask, a_sign)
-            return SteeringReading((raw * a_scale + a_offset) * a_si, counter, t)
-
-        return steering
+        return one_signal("WHEEL_ANGLE", SteeringReading)
     if kind is MessageKind.VEHICLE_SPEED:
-        v_shift, v_mask, v_sign, v_scale, v_offset, v_si = physical("SPEED")
-
-        def speed(word: int, counter: int, t: float) -> Reading:
-            raw = _field_raw(word, v_shift, v_mask, v_sign)
-            return SpeedReading((raw * v_scale + v_offset) * v_si, counter, t)
-
-        return speed
+        return one_signal("SPEED", SpeedReading)
     if kind is MessageKind.ECU_STATUS:
         available = flag("AUTOSTEER_AVAILABLE")
         override = flag("OPERATOR_OVERRIDE")

@@ -349,15 +349,6 @@ def _deg(value: float | None) -> float | None:
     return None if value is None else math.degrees(value)
 
 
-def _gains_view(gains: Gains) -> dict[str, float]:
-    return {
-        "k_y": gains.backstepping.k_y,
-        "k_theta": gains.backstepping.k_theta,
-        "kp": gains.classical.kp,
-        "kd": gains.classical.kd,
-    }
-
-
 def _geometry_view(geometry: ImplementGeometry) -> dict[str, object]:
     return {
         "name": geometry.name,
@@ -762,7 +753,7 @@ class ControlHandler:
             "deviation": deviation,
             "command": command_view,
             "law": settings.law.value,
-            "gains": _gains_view(settings.gains),
+            "gains": settings.gains.flat(),
             "geometry": _geometry_view(settings.implement),
             "tool_error_source": settings.tool_error.value,
             "slip_compensation": settings.slip_compensation,
@@ -862,7 +853,7 @@ class ControlHandler:
             )
         if match_classical and ("kp" in given or "kd" in given):
             raise _RejectedError(ErrorCode.BAD_REQUEST, "gains: match_classical excludes kp and kd")
-        current = _gains_view(old.gains)
+        current = old.gains.flat()
         values = {**current, **given}
         try:
             backstepping = BacksteppingGains(k_y=values["k_y"], k_theta=values["k_theta"])
@@ -880,7 +871,7 @@ class ControlHandler:
         return self._persist(
             new,
             {
-                "gains": {"old": current, "new": _gains_view(gains)},
+                "gains": {"old": current, "new": gains.flat()},
                 "settling_distance": {
                     "law": old.law.value,
                     "old": _settling(old.law, old.gains, old.implement),

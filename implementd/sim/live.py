@@ -72,6 +72,7 @@ from implementd.sim.peer import (
     ManualReason,
     PeerSettings,
     RateSchedule,
+    SensorSettings,
     SimulatedEcu,
     VehicleSide,
     epoch_sentences,
@@ -111,15 +112,16 @@ def _rate(key: str, value: float, high: float) -> None:
 
 
 @dataclass(frozen=True, slots=True)
-class LiveSettings:
+class LiveSettings(SensorSettings):
     """How the live simulator is wired (interfaces) and paced (rates in Hz, times in s).
 
     ``datum`` places the scenario's ENU frame on Earth; None means the path's own datum when it
     has one, else :data:`DEFAULT_DATUM`. The daemon must convert GGA with the same datum.
-    ``speed`` (m/s) replaces the scenario's. GGA carries ``satellites``, ``hdop`` and, for the
-    differential qualities (2, 4, 5), ``correction_age`` s. ``serial_backlog`` (bytes) is how
-    much unread NMEA may wait in the pty before it is discarded. ``max_rows`` bounds the
-    telemetry kept in memory (oldest dropped; the |y_T| statistics still cover the whole run).
+    ``speed`` (m/s) replaces the scenario's. The vehicle side's sensor rates, set-point timeout
+    and GGA fields are the (keyword-only) :class:`~implementd.sim.peer.SensorSettings`; each
+    sensor rate is at most ``physics_rate``. ``serial_backlog`` (bytes) is how much unread NMEA
+    may wait in the pty before it is discarded. ``max_rows`` bounds the telemetry kept in
+    memory (oldest dropped; the |y_T| statistics still cover the whole run).
     """
 
     serial_link: Path
@@ -129,15 +131,7 @@ class LiveSettings:
     dbc: Path = field(default_factory=default_dbc)
     datum: Datum | None = None
     physics_rate: float = 100.0
-    encoder_rate: float = 100.0
-    speed_rate: float = 50.0
-    ecu_rate: float = 20.0
     speed: float | None = None
-    setpoint_timeout: float = 0.1
-    satellites: int = 14
-    hdop: float = 0.7
-    correction_age: float = 1.0
-    talker: str = "GP"
     serial_backlog: int = 1024
     max_rows: int | None = None
     protocol: str = "dbc"  # the vehicle's CAN protocol: "dbc" (the ECU) or "isobus" (a tractor)
@@ -164,7 +158,9 @@ class LiveSettings:
             isinstance(self.speed, int | float) and 0.0 < self.speed <= MAX_SPEED
         ):
             raise ConfigError("speed", f"must be in (0, {MAX_SPEED:g}] m/s, got {self.speed!r}")
-        self.peer_settings()  # the vehicle side's own checks (set-point timeout, GGA fields)
+        # The vehicle side's own checks (set-point timeout, GGA fields); a slots dataclass is a
+        # new class, so zero-argument super() does not find it (3.11).
+        SensorSettings.__post_init__(self)
         if isinstance(self.serial_backlog, bool) or not (
             isinstance(self.serial_backlog, int) and 0 <= self.serial_backlog <= 1 << 20
         ):
@@ -178,22 +174,16 @@ class LiveSettings:
         ):
             raise ConfigError("max_rows", f"must be a positive int or None, got {self.max_rows!r}")
 
-    def peer_settings(self, scenario: Scenario | None = None) -> PeerSettings:
-        """The vehicle side for these settings (the fields of the same name), with the datum,
+    def peer_settings(self, scenario: Scenario) -> PeerSettings:
+        """The vehicle side for these settings (their :class:`SensorSettings`), with the datum,
         antenna and GNSS rate of ``scenario``."""
-        values: dict[str, Any] = {
-            f.name: getattr(self, f.name)
-            for f in fields(PeerSettings)
-            if f.name in LiveSettings.__dataclass_fields__ and f.name != "datum"
-        }
-        if scenario is not None:
-            sensors = scenario.sensors
-            values.update(
-                datum=self.datum or scenario.path.datum or DEFAULT_DATUM,
-                antenna=sensors.antenna,
-                gnss_rate=sensors.gnss_rate,
-            )
-        return PeerSettings(**values)
+        sensors = scenario.sensors
+        return PeerSettings(
+            datum=self.datum or scenario.path.datum or DEFAULT_DATUM,
+            antenna=sensors.antenna,
+            gnss_rate=sensors.gnss_rate,
+            **{f.name: getattr(self, f.name) for f in fields(SensorSettings)},
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -482,7 +472,7 @@ class LiveVehicle:
                 setpoints_rejected=report.setpoints_rejected,
                 late_ticks=report.late_ticks,
             )
-        return self.report()
+        return report
 
     async def _loop(self, loop: asyncio.AbstractEventLoop, duration: float | None) -> str:
         period = 1.0 / self.settings.physics_rate

@@ -25,6 +25,7 @@ import math
 import os
 from collections import deque
 from dataclasses import dataclass, field, replace
+from typing import Final
 
 import numpy as np
 
@@ -45,6 +46,46 @@ from implementd.sim.judge import RunJudge, Verdict, offline_inputs
 from implementd.sim.motion_heading import SimulatedMotionHeading
 from implementd.sim.scenario import Event, EventKind, Run, Scenario
 from implementd.sim.vehicle import GnssSample, SensorModel, SimulatedVehicle, VehicleState
+
+TRUTH_CAPTURE: Final = 20.0  # m, the truth trackers' capture distance (T's adds the reach)
+
+
+class TruthTrackers:
+    """The ground truth of a run, as every simulator judges it (offline, optimal, the plant).
+
+    O's and T's projections on the path from the *true* pose (T exact, from the run's
+    implement), each tracked from tick to tick; the run has reached the path's end when O is
+    past it or O or T is within ``end_margin`` of it.
+    """
+
+    __slots__ = ("_end_s", "_implement", "o", "t")
+
+    def __init__(self, scenario: Scenario, run: Run) -> None:
+        path = scenario.path
+        self._implement = run.implement
+        self._end_s = path.length - scenario.end_margin
+        self.o = PathTracker(path, capture_distance=TRUTH_CAPTURE)
+        self.t = PathTracker(path, capture_distance=TRUTH_CAPTURE + run.implement.reach)
+
+    def project(
+        self, pose: Pose2D
+    ) -> tuple[PathMatch | None, tuple[float, float], PathMatch | None]:
+        """O's match, T's position and T's match (a match is None beyond the capture)."""
+        match_o = self.o.project(pose.x, pose.y, pose.yaw)
+        tool = tool_point(pose.x, pose.y, pose.yaw, self._implement)
+        return match_o, tool, self.t.project(tool[0], tool[1], pose.yaw)
+
+    def at_end(self, match_o: PathMatch, match_t: PathMatch | None) -> bool:
+        """Whether the run is at the path's end, from this tick's matches (see the class)."""
+        furthest = max(match_o.s, match_t.s if match_t is not None else -math.inf)
+        return match_o.status is MatchStatus.AFTER_END or furthest >= self._end_s
+
+
+def true_tool_error(match_t: PathMatch | None) -> float | None:
+    """y_T, the truth: T's lateral deviation while T projects onto the path, else None."""
+    if match_t is None or match_t.status is not MatchStatus.ON_PATH:
+        return None
+    return match_t.lateral
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,8 +274,7 @@ def simulate(
         observer = SlidingObserver(
             scenario.sliding or SlidingObserverConfig(wheelbase=vehicle_model.wheelbase)
         )
-    truth_o = PathTracker(path, capture_distance=20.0)
-    truth_t = PathTracker(path, capture_distance=20.0 + run.implement.reach)
+    truth = TruthTrackers(scenario, run)
     # Event noise and the roll sensor draw from their own generator: the main sensor noise
     # sequence stays the same with or without them.
     side_rng = np.random.default_rng([sensors.seed, 7919])
@@ -256,7 +296,6 @@ def simulate(
     stop_reason = "duration limit"
     completed = False
     max_ticks = int(scenario.duration_limit * scenario.control_rate)
-    end_s = path.length - scenario.end_margin
     s_now = scenario.start.s
     prev_inputs: tuple[float, float] | None = None
     for tick in range(max_ticks):
@@ -324,9 +363,7 @@ def simulate(
                 estimate.pose, speed_measured, steering_measured, sliding_estimate
             )
         true_pose = vehicle.state.pose
-        match_o = truth_o.project(true_pose.x, true_pose.y, true_pose.yaw)
-        tx, ty = tool_point(true_pose.x, true_pose.y, true_pose.yaw, run.implement)
-        match_t = truth_t.project(tx, ty, true_pose.yaw)
+        match_o, _tool, match_t = truth.project(true_pose)
         if match_o is None:
             stop_reason = "vehicle left the path's capture distance"
             break
@@ -352,11 +389,7 @@ def simulate(
             cannot_command += 1
         vehicle.command(angle, t)
         compensation = Compensation.OFF if result is None else result.compensation
-        tool_err = (
-            match_t.lateral
-            if match_t is not None and match_t.status is MatchStatus.ON_PATH
-            else None
-        )
+        tool_err = true_tool_error(match_t)
         judge.observe(decision, t, s_now, tool_err, saturated_now)
         # delta_cmd as the daemon's: what is sent enabled (the law's angle, HOLD's latched one)
         held = decision.command is CommandKind.HOLD
@@ -389,8 +422,7 @@ def simulate(
         if stopped is not None:
             stop_reason = f"the daemon would stop: {stopped.reason}"
             break
-        furthest = max(match_o.s, match_t.s if match_t is not None else -math.inf)
-        if match_o.status is MatchStatus.AFTER_END or furthest >= end_s:
+        if truth.at_end(match_o, match_t):
             stop_reason = "path end"
             completed = True
             break

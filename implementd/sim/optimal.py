@@ -43,17 +43,21 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from implementd.core.geometry import tool_point
-from implementd.core.path import MatchStatus, PathTracker
+from implementd.core.path import PathTracker
 from implementd.errors import ScenarioError
 from implementd.formats.telemetry import TelemetryRow
-from implementd.sim.offline import RunResult, start_state, truth_row
+from implementd.sim.offline import (
+    TRUTH_CAPTURE,
+    RunResult,
+    TruthTrackers,
+    start_state,
+    true_tool_error,
+    truth_row,
+)
 from implementd.sim.scenario import Run, Scenario
 from implementd.sim.vehicle import SensorModel, SimulatedVehicle, VehicleState
 
 __all__ = ["OptimalResult", "optimal_run"]
-
-_CAPTURE = 20.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,8 +105,7 @@ def _simulate(
         sensors=_quiet(scenario.sensors),
         state=VehicleState(pose=state.pose, steering_angle=state.steering_angle, speed=state.speed),
     )
-    truth_o = PathTracker(path, capture_distance=_CAPTURE)
-    truth_t = PathTracker(path, capture_distance=_CAPTURE + run.implement.reach)
+    truth = TruthTrackers(scenario, run)
     n = len(requests)
     poses = np.full((n + 1, 3), np.nan)
     wheel = np.full(n + 1, np.nan)
@@ -111,18 +114,15 @@ def _simulate(
     normal = np.zeros((n + 1, 2))
     rows: list[TelemetryRow] = []
     tick = dt / record_every
-    end_s = path.length - scenario.end_margin
     completed = False
     for k in range(n + 1):
         for sub in range(record_every):
             t = k * dt + sub * tick
             pose = vehicle.state.pose
-            match_o = truth_o.project(pose.x, pose.y, pose.yaw)
-            tx, ty = tool_point(pose.x, pose.y, pose.yaw, run.implement)
-            match_t = truth_t.project(tx, ty, pose.yaw)
+            match_o, _tool, match_t = truth.project(pose)
             if match_o is None:
                 raise ScenarioError("optimal", "the optimiser drove the vehicle off the path")
-            on_path = match_t is not None and match_t.status is MatchStatus.ON_PATH
+            tool_err = true_tool_error(match_t)
             if sub == 0:
                 poses[k] = (pose.x, pose.y, pose.yaw)
                 wheel[k] = vehicle.state.steering_angle
@@ -131,20 +131,19 @@ def _simulate(
                     heading = path.heading_at(min(max(match_t.s, 0.0), path.length))
                     foot[k] = (fx, fy)
                     normal[k] = (-math.sin(heading), math.cos(heading))
-                    if on_path:
-                        tool_error[k] = match_t.lateral
+                    if tool_err is not None:
+                        tool_error[k] = tool_err
             rows.append(
                 truth_row(
                     t,
                     match_o,
                     pose,
                     scenario.segment_at(match_o.s),
-                    match_t.lateral if on_path and match_t is not None else None,
+                    tool_err,
                     (float(requests[min(k, n - 1)]), vehicle.state.steering_angle, scenario.speed),
                 )
             )
-            furthest = max(match_o.s, match_t.s if match_t is not None else -math.inf)
-            if not completed and (match_o.status is MatchStatus.AFTER_END or furthest >= end_s):
+            if not completed and truth.at_end(match_o, match_t):
                 completed = True
             if k == n:
                 break
@@ -397,7 +396,7 @@ def optimal_run(
     dt, n_delay, per = _knot_period(scenario)
     # Knots until O or T reaches the end margin (where the laws' runs stop), at constant speed.
     state0 = start_state(scenario, run) if initial is None else initial
-    tracker = PathTracker(scenario.path, capture_distance=_CAPTURE)
+    tracker = PathTracker(scenario.path, capture_distance=TRUTH_CAPTURE)
     match0 = tracker.project(state0.pose.x, state0.pose.y, state0.pose.yaw)
     s0 = match0.s if match0 is not None else 0.0
     remaining = scenario.path.length - scenario.end_margin - s0 - max(0.0, run.implement.ts)

@@ -80,6 +80,7 @@ __all__ = [
     "PeerSettings",
     "RateSchedule",
     "SensorFrame",
+    "SensorSettings",
     "Sensors",
     "SimulatedEcu",
     "VehicleOutput",
@@ -308,14 +309,16 @@ def _check_rate(key: str, value: float) -> None:
         raise ConfigError(key, f"must be a rate in (0, {MAX_RATE:g}] Hz, got {value!r}")
 
 
-@dataclass(frozen=True, slots=True)
-class PeerSettings:
-    """The vehicle side's wiring: where the vehicle is (datum, antenna lever arm), how often
-    each sensor reports (Hz) and what the receiver prints. ``vtg`` adds a VTG to each epoch."""
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SensorSettings:
+    """How often each sensor frame goes out (Hz), the ECU's set-point timeout (s) and what the
+    receiver prints in GGA (``correction_age`` s for the differential qualities 2, 4 and 5).
 
-    datum: Datum = DEFAULT_DATUM
-    antenna: LeverArm = field(default_factory=lambda: LeverArm(0.6, 0.0, 1.5))
-    gnss_rate: float = 10.0
+    The settings of the vehicle side that do not come from a scenario: :class:`PeerSettings`
+    and the live simulator's :class:`~implementd.sim.live.LiveSettings` both have them, with
+    these defaults and checks. Keyword-only, so each subclass keeps its own fields in front.
+    """
+
     encoder_rate: float = 100.0
     speed_rate: float = 50.0
     ecu_rate: float = 20.0
@@ -324,10 +327,9 @@ class PeerSettings:
     hdop: float = 0.7
     correction_age: float = 1.0
     talker: str = "GP"
-    vtg: bool = False
 
     def __post_init__(self) -> None:
-        for key in ("gnss_rate", "encoder_rate", "speed_rate", "ecu_rate"):
+        for key in ("encoder_rate", "speed_rate", "ecu_rate"):
             _check_rate(key, getattr(self, key))
         if not (
             isinstance(self.setpoint_timeout, int | float) and 0.0 < self.setpoint_timeout <= 10.0
@@ -349,6 +351,23 @@ class PeerSettings:
             )
         if not (len(self.talker) == 2 and self.talker.isascii() and self.talker.isupper()):
             raise ConfigError("talker", f"must be two upper-case letters, got {self.talker!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class PeerSettings(SensorSettings):
+    """The vehicle side's wiring: where the vehicle is (datum, antenna lever arm), how often
+    the receiver gives an epoch (Hz) and the :class:`SensorSettings`. ``vtg`` adds a VTG to
+    each epoch."""
+
+    datum: Datum = DEFAULT_DATUM
+    antenna: LeverArm = field(default_factory=lambda: LeverArm(0.6, 0.0, 1.5))
+    gnss_rate: float = 10.0
+    vtg: bool = False
+
+    def __post_init__(self) -> None:
+        _check_rate("gnss_rate", self.gnss_rate)
+        # A slots dataclass is a new class: zero-argument super() does not find it (3.11).
+        SensorSettings.__post_init__(self)
 
 
 @dataclass(frozen=True, slots=True)

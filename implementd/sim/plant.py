@@ -24,7 +24,6 @@ or T reaches ``path.length - end_margin``.
 
 from __future__ import annotations
 
-import math
 from array import array
 from collections import deque
 from dataclasses import dataclass, replace
@@ -32,16 +31,16 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from implementd.core.estimation import Pose2D, antenna_from_rear_axle
-from implementd.core.geometry import tool_point
-from implementd.core.path import MatchStatus, PathTracker
 from implementd.formats.telemetry import TelemetryRow
 from implementd.sim.dynamic import DynamicVehicle
 from implementd.sim.offline import (
     ErrorStats,
+    TruthTrackers,
     error_stats,
     ground_at,
     make_vehicle,
     start_state,
+    true_tool_error,
     truth_row,
 )
 from implementd.sim.peer import EcuDecision, ManualReason, VehicleOutput, VehicleSide
@@ -49,8 +48,6 @@ from implementd.sim.scenario import Run, Scenario
 from implementd.sim.vehicle import SimulatedVehicle
 
 __all__ = ["LiveTruth", "PlantTick", "SimulatedPlant"]
-
-_CAPTURE: float = 20.0  # m, the truth trackers' capture distance (plus the implement's reach)
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,10 +115,7 @@ class SimulatedPlant:
                 model=scenario.vehicle, sensors=scenario.sensors, state=state
             )
         state.speed = speed
-        path = scenario.path
-        self._truth_o = PathTracker(path, capture_distance=_CAPTURE)
-        self._truth_t = PathTracker(path, capture_distance=_CAPTURE + run.implement.reach)
-        self._end_s = path.length - scenario.end_margin
+        self._trackers = TruthTrackers(scenario, run)
         self._rows: deque[TelemetryRow] = deque(maxlen=max_rows)
         self._abs_tool_errors = array("d")
         self._initial_steering = state.steering_angle
@@ -175,15 +169,7 @@ class SimulatedPlant:
     def _observe(self, t: float) -> LiveTruth:
         state = self.vehicle.state
         pose = state.pose
-        implement = self.run_spec.implement
-        match_o = self._truth_o.project(pose.x, pose.y, pose.yaw)
-        tool = tool_point(pose.x, pose.y, pose.yaw, implement)
-        match_t = self._truth_t.project(tool[0], tool[1], pose.yaw)
-        tool_error = (
-            match_t.lateral
-            if match_t is not None and match_t.status is MatchStatus.ON_PATH
-            else None
-        )
+        match_o, tool, match_t = self._trackers.project(pose)
         decision = self._decision
         return LiveTruth(
             t=t,
@@ -194,7 +180,7 @@ class SimulatedPlant:
             tool=tool,
             s=None if match_o is None else match_o.s,
             lateral=None if match_o is None else match_o.lateral,
-            tool_error=tool_error,
+            tool_error=true_tool_error(match_t),
             segment=None if match_o is None else self.scenario.segment_at(match_o.s),
             engaged=decision.engaged,
             steering_request=decision.request,
@@ -207,8 +193,8 @@ class SimulatedPlant:
         if truth.s is None or truth.lateral is None:
             self.off_path_ticks += 1
             return None
-        match_o = self._truth_o.last
-        match_t = self._truth_t.last
+        match_o = self._trackers.o.last
+        match_t = self._trackers.t.last
         if match_o is None:  # pragma: no cover - _observe just matched
             return None
         pose = truth.pose
@@ -229,7 +215,6 @@ class SimulatedPlant:
         )
         if truth.tool_error is not None:
             self._abs_tool_errors.append(abs(truth.tool_error))
-        furthest = max(match_o.s, match_t.s if match_t is not None else -math.inf)
-        if match_o.status is MatchStatus.AFTER_END or furthest >= self._end_s:
+        if self._trackers.at_end(match_o, match_t):
             return "path end"
         return None
