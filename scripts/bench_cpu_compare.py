@@ -8,12 +8,15 @@ this interpreter and its installed dependencies) and from this working tree, ``-
 (A B A B ...), so that both meet the machine's load alike. Prints each run's daemon CPU (the
 process's user+system time minus the benchmark's frame-generator thread, per cent of one core;
 the event-loop and CAN Notifier threads alone in brackets), then the medians and their ratio
-against the target (after / before <= 0.5).
+against the target (after / before <= 0.5). ``--hold-ticks N`` passes the experiment of that
+name to the after runs only (bench_latency: the connection's tick runs every Nth period once
+engaged): the ratio then says what a nearly free tick would give, and no verdict is printed.
 
 Usage (from the repository, with .venv active; about 2.5 min a run with the baseline)::
 
     python scripts/bench_cpu_compare.py                 # 3 pairs against e268601
     python scripts/bench_cpu_compare.py --pairs 1 --duration 20 --no-baseline   # a quick look
+    python scripts/bench_cpu_compare.py --no-baseline --hold-ticks 100   # a nearly free tick
 """
 
 from __future__ import annotations
@@ -48,8 +51,8 @@ def unpack(rev: str, into: Path) -> Path:
     return tree
 
 
-def one_run(tree: Path, args: argparse.Namespace, out: Path) -> dict[str, float]:
-    cmd = [sys.executable, str(tree / "scripts" / "bench_latency.py"), *COMMAND]
+def one_run(tree: Path, args: argparse.Namespace, out: Path, extra: list[str]) -> dict[str, float]:
+    cmd = [sys.executable, str(tree / "scripts" / "bench_latency.py"), *COMMAND, *extra]
     cmd += ["--duration", str(args.duration), "--json", str(out)]
     if args.baseline:
         cmd.append("--baseline")
@@ -73,7 +76,17 @@ def main() -> int:
     parser.add_argument("--pairs", type=int, default=3)
     parser.add_argument("--duration", type=float, default=60.0, help="s measured per run")
     parser.add_argument("--no-baseline", dest="baseline", action="store_false")
+    parser.add_argument(
+        "--hold-ticks",
+        type=int,
+        default=1,
+        metavar="N",
+        help="experiment for the after runs: the tick runs every Nth period once engaged",
+    )
     args = parser.parse_args()
+    if args.hold_ticks < 1:
+        parser.error(f"--hold-ticks: expected a whole number >= 1, got {args.hold_ticks}")
+    held = ["--hold-ticks", str(args.hold_ticks)] if args.hold_ticks > 1 else []
     head = subprocess.run(
         ["git", "-C", str(ROOT), "describe", "--always", "--dirty"],
         check=True,
@@ -85,20 +98,28 @@ def main() -> int:
         f"{os.cpu_count()} cores, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}"
     )
     print("  bench_latency.py " + " ".join(COMMAND) + (" --baseline" if args.baseline else ""))
+    if held:
+        print("  after runs: " + " ".join(held) + " (an experiment: the ratio is not the target's)")
     before: list[float] = []
     after: list[float] = []
     with tempfile.TemporaryDirectory(prefix="bench-cpu-") as tmp:
         work = Path(tmp)
         old = unpack(args.before, work)
         for k in range(1, args.pairs + 1):
-            for label, tree, sink in (("before", old, before), ("after ", ROOT, after)):
-                cpu = one_run(tree, args, work / f"{label.strip()}-{k}.json")
+            runs: tuple[tuple[str, Path, list[float], list[str]], ...] = (
+                ("before", old, before, []),
+                ("after ", ROOT, after, held),
+            )
+            for label, tree, sink, extra in runs:
+                cpu = one_run(tree, args, work / f"{label.strip()}-{k}.json", extra)
                 sink.append(cpu["daemon"])
                 print(f"  {time.strftime('%H:%M:%S')} pair {k} {label} {describe(cpu)}")
                 sys.stdout.flush()
     b, a = statistics.median(before), statistics.median(after)
     ratio = a / b
     verdict = "ok" if ratio <= 0.5 else "MISSED"
+    if held:
+        verdict = f"not judged (after runs with --hold-ticks {args.hold_ticks})"
     print(
         f"daemon CPU at 100 Hz, median of {args.pairs}: before {b:.2f} %, after {a:.2f} % "
         f"of a core: after / before = {ratio:.2f} ({(ratio - 1) * 100:+.0f} %)  "

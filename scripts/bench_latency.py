@@ -43,13 +43,17 @@ Measured, over ``--duration`` s after ``--warmup`` s (READY and engaged by then)
 
 ``--variants`` lists the daemon set-ups to compare, run in turn for each rate so that they meet
 the machine's load alike: the event loop's selector, ``epoll`` (asyncio's default on Linux,
-whose timeout has 1 ms resolution, rounded up) or ``select`` (``selectors.SelectSelector``:
-microsecond timeouts); the scheduling policy, ``other`` or ``fifo`` (SCHED_FIFO, priority 20,
-set on this process before the daemon's threads start); ``/freeze``: ``gc.collect();
-gc.freeze()`` once the daemon is built. ``--baseline`` adds, before each, a run without the
-daemon: the same deadline loop doing nothing and a bare reader of the same pty, i.e. what the
-platform alone gives. Prints one table per run and the machine context (load average at start
-and end of each run, how busy all CPUs were over the window, hypervisor steal).
+whose timeout has 1 ms resolution, rounded up), ``select`` (``selectors.SelectSelector``:
+microsecond timeouts) or ``uvloop`` (libuv's loop, if installed: ``pip install uvloop``; its
+timers have 1 ms resolution); the scheduling policy, ``other`` or ``fifo`` (SCHED_FIFO,
+priority 20, set on this process before the daemon's threads start); ``/freeze``:
+``gc.collect(); gc.freeze()`` once the daemon is built. ``--baseline`` adds, before each, a run
+without the daemon: the same deadline loop doing nothing and a bare reader of the same pty,
+i.e. what the platform alone gives. ``--hold-ticks N`` is an experiment, not a measurement of
+the daemon: once it is engaged, the connection's tick runs every Nth period only and the others
+hand back its last snapshot (whose frames go out again), which shows what the rest of each
+wake-up costs with a nearly free tick. Prints one table per run and the machine context (load
+average at start and end of each run, how busy all CPUs were over the window, hypervisor steal).
 """
 
 from __future__ import annotations
@@ -426,9 +430,20 @@ async def run_daemon(
         raise RuntimeError("bench_latency: the daemon has no DBC protocol")
     setpoint_id = protocol.frame_id(MessageKind.STEER_CMD)
 
+    hold = args.hold_ticks
+    held: list[Any] = []  # the last engaged snapshot, with --hold-ticks
+    calls = 0
+
     def timed_tick(now: float) -> Any:
+        nonlocal calls
         began = perf()
-        output = core_tick(now)
+        calls += 1
+        if held and calls % hold:
+            output = held[0]
+        else:
+            output = core_tick(now)
+            if hold > 1 and output.mode is Mode.ENGAGED:
+                held[:] = [output]
         if recording:
             result.core_tick.append(perf() - began)
         return output
@@ -768,6 +783,14 @@ def set_scheduling(sched: str) -> None:
 def loop_factory(selector: str) -> Any:
     if selector == "select":
         return lambda: asyncio.SelectorEventLoop(selectors.SelectSelector())
+    if selector == "uvloop":
+        try:
+            import uvloop
+        except ImportError as err:
+            raise SystemExit(
+                "bench_latency: the uvloop variant needs uvloop: pip install uvloop"
+            ) from err
+        return uvloop.new_event_loop
     return asyncio.new_event_loop
 
 
@@ -848,7 +871,11 @@ def print_result(r: RunResult, args: argparse.Namespace) -> None:
         f"   CPU (% of one core): daemon {cpu['daemon']:.2f} "
         f"(process {cpu['process']:.2f} - generator thread {cpu['generator']:.2f}; "
         f"event-loop thread {cpu['main']:.2f}, CAN Notifier thread {cpu['notifier']:.2f})"
-        f"  target < 10: {verdict(cpu['daemon'] < 10.0)}"
+        + (
+            f"  experiment (--hold-ticks {args.hold_ticks}): no verdict"
+            if args.hold_ticks > 1
+            else f"  target < 10: {verdict(cpu['daemon'] < 10.0)}"
+        )
     )
     print(
         f"   machine over the window: {cpu['machine_busy']:.0f}% of all {os.cpu_count()} CPUs "
@@ -886,11 +913,21 @@ def print_result(r: RunResult, args: argparse.Namespace) -> None:
         print("   notes: " + "; ".join(notes))
 
 
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
+
+
 def parse_variant(text: str) -> tuple[str, str, bool]:
     parts = text.split("/")
     if (
         len(parts) not in (2, 3)
-        or parts[0] not in ("epoll", "select")
+        or parts[0] not in ("epoll", "select", "uvloop")
         or parts[1] not in ("other", "fifo")
         or (len(parts) == 3 and parts[2] != "freeze")
     ):
@@ -908,7 +945,7 @@ def main() -> int:
         type=parse_variant,
         default=[parse_variant("epoll/other"), parse_variant("select/fifo/freeze")],
         metavar="SELECTOR/SCHED[/freeze]",
-        help="daemon set-ups, run in turn for each rate: selector epoll|select, scheduling "
+        help="daemon set-ups, run in turn for each rate: selector epoll|select|uvloop, scheduling "
         f"other|fifo (SCHED_FIFO priority {FIFO_PRIORITY}), /freeze: gc.collect(); gc.freeze() "
         "once the daemon is built (default: epoll/other, as shipped, then select/fifo/freeze)",
     )
@@ -928,6 +965,14 @@ def main() -> int:
         help="sys.setswitchinterval() for this process (s; Python's default is 0.005)",
     )
     parser.add_argument("--keep", type=FsPath, help="copy each run's daemon log to this directory")
+    parser.add_argument(
+        "--hold-ticks",
+        type=positive_int,
+        default=1,
+        metavar="N",
+        help="experiment: once engaged, run the connection's tick every Nth period only and hand "
+        "back its last snapshot in between (default 1: every tick real)",
+    )
     # writer role
     parser.add_argument("--fd", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--t0", type=float, help=argparse.SUPPRESS)
