@@ -213,7 +213,7 @@ def write_meander(file: Path, points: int) -> None:
 
 
 def path_module() -> str:
-    for name in ("implementd.formats.paths", "implementd.core.path"):
+    for name in ("implementd.io.files", "implementd.formats.paths", "implementd.core.path"):
         with contextlib.suppress(ImportError):
             module = __import__(name, fromlist=["load_path"])
             if hasattr(module, "load_path"):
