@@ -321,6 +321,8 @@ def sliding_rows(args: argparse.Namespace) -> list[Row]:
     dev = Deviation(lateral=0.08, angular=0.03, curvature=0.1, curvature_rate=0.0)
     rows = []
     for law in LawName:
+        if law is LawName.MPC:
+            continue  # it keeps a solver workspace: its row is in predictive_rows
         command = compute_command_sliding(law, dev, geometry, gains, limits, meas, sliding)
         if command.angle is None:
             raise RuntimeError(f"{law} cannot command: {command.cannot_command}")
@@ -570,7 +572,12 @@ def after_busy_wait(
             setup(i)
         busy_wait(gap)
 
-    return measure(name, call, number=max(50, args.paced // 3), repeats=3, setup=wait, note=note)
+    return measure(name, call, number=busy_wait_calls(args), repeats=3, setup=wait, note=note)
+
+
+def busy_wait_calls(args: argparse.Namespace) -> int:
+    """Calls per batch of an after_busy_wait() row (3 batches, then twice as many singles)."""
+    return max(50, args.paced // 3)
 
 
 def fused_reference(x: float, y: float, yaw: float, speed: float) -> float:
@@ -724,7 +731,8 @@ def part_rows(args: argparse.Namespace, world: World, snap: Snapshot) -> list[Ro
     """The tick's parts, alone, at the tick's own operating point; and tick / their sum."""
     settings = world.core.settings
     pose0 = Pose2D(snap.x or 0.0, snap.y or 0.0, snap.yaw or 0.0)
-    steps = args.number * (args.repeats + 3)
+    # Enough poses for measure() and for after_busy_wait(), which calls as often as the paced row.
+    steps = max(args.number * (args.repeats + 3), 5 * busy_wait_calls(args) + 2)
     trackers = (
         PathTracker(world.path, capture_distance=world.config.path.capture_distance),
         PathTracker(

@@ -12,6 +12,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
 from conftest import REPO
 
 SCRIPTS = REPO / "scripts"
@@ -49,3 +50,17 @@ def test_bench_latency_refuses_an_unknown_selector_in_one_line() -> None:
     assert done.returncode == 2
     assert "expected SELECTOR/SCHED[/freeze], got 'kqueue/fifo'" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+@pytest.mark.slow
+def test_bench_core_runs_every_section_to_its_end() -> None:
+    # Small batches: the rows' figures mean nothing here, only that each section still runs
+    # (the sliding rows stopped at mpc once mpc was a law; small --number ran the parts after
+    # a busy wait off the end of their poses).
+    done = run_script(
+        "bench_core.py", "--number", "20", "--repeats", "2", "--paced", "20", timeout=300.0
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "Connection.tick / sum of its parts" in done.stdout
+    assert "compute_command_sliding backstepping" in done.stdout
+    assert "mpc (one solve, warm)" in done.stdout
