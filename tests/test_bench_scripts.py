@@ -64,3 +64,35 @@ def test_bench_core_runs_every_section_to_its_end() -> None:
     assert "Connection.tick / sum of its parts" in done.stdout
     assert "compute_command_sliding backstepping" in done.stdout
     assert "mpc (one solve, warm)" in done.stdout
+
+
+@pytest.mark.slow
+def test_bench_latency_measures_the_daemon_and_its_floor() -> None:
+    done = run_script(
+        "bench_latency.py",
+        *("--rates", "100", "--variants", "select/other", "--load", "none"),
+        *("--duration", "1", "--warmup", "0.5", "--baseline", "--hold-ticks", "10"),
+        timeout=300.0,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "bare loop" in done.stdout
+    assert "== control 100 Hz" in done.stdout
+    assert "experiment (--hold-ticks 10): no verdict" in done.stdout
+    assert "target < 10" not in done.stdout  # no verdict over a run with held ticks
+
+
+@pytest.mark.slow
+def test_bench_path_load_keeps_set_points_going_with_the_shipped_effect() -> None:
+    done = run_script(
+        "bench_path_load.py",
+        "--points",
+        "20000",
+        "--variants",
+        "effect",
+        "--baseline",
+        "1",
+        timeout=300.0,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "variant effect:" in done.stdout
+    assert "load     set-points" in done.stdout
