@@ -51,8 +51,9 @@ priority 20, set on this process before the daemon's threads start); ``/freeze``
 without the daemon: the same deadline loop doing nothing and a bare reader of the same pty,
 i.e. what the platform alone gives. ``--hold-ticks N`` is an experiment, not a measurement of
 the daemon: once it is engaged, the connection's tick runs every Nth period only and the others
-hand back its last snapshot (whose frames go out again), which shows what the rest of each
-wake-up costs with a nearly free tick. Prints one table per run and the machine context (load
+hand back its last engaged snapshot without transitions (whose set-point goes out again;
+CTRL_STATUS only with the real ticks), which shows what the rest of each wake-up costs with a
+nearly free tick. Prints one table per run and the machine context (load
 average at start and end of each run, how busy all CPUs were over the window, hypervisor steal).
 """
 
@@ -443,8 +444,10 @@ async def run_daemon(
             output = held[0]
         else:
             output = core_tick(now)
-            if hold > 1 and output.mode is Mode.ENGAGED:
-                held[:] = [output]
+            if hold > 1 and output.mode is Mode.ENGAGED and not output.transitions:
+                # Held: its set-point only (a CTRL_STATUS goes out with the real ticks).
+                setpoints = tuple(f for f in output.frames if f.arbitration_id == setpoint_id)
+                held[:] = [output._replace(frames=setpoints)]
         if recording:
             result.core_tick.append(perf() - began)
         return output
