@@ -82,7 +82,7 @@ def test_bench_latency_measures_the_daemon_and_its_floor() -> None:
 
 
 @pytest.mark.slow
-def test_bench_path_load_keeps_set_points_going_with_the_shipped_effect() -> None:
+def test_bench_path_load_runs_the_shipped_effect_variant() -> None:
     done = run_script(
         "bench_path_load.py",
         "--points",
@@ -94,5 +94,7 @@ def test_bench_path_load_keeps_set_points_going_with_the_shipped_effect() -> Non
         timeout=300.0,
     )
     assert done.returncode == 0, done.stderr[-2000:]
+    # That set-points keep going during a load is tests/test_path_load_live.py's to prove; here,
+    # only that the benchmark still runs and prints its rows.
     assert "variant effect:" in done.stdout
     assert "load     set-points" in done.stdout
